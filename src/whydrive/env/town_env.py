@@ -1,0 +1,181 @@
+"""The driving environment: the paper's state, action and reward in a whydrive town.
+
+Observation (float32, physical units, PAPER.md section 1): (v, d, phi) followed by the
+route's `n_waypoints` waypoints in the car's frame, (x0, y0, x1, y1, ...):
+  v    speed (m/s), d lateral offset from the lane centre (m, left positive),
+  phi  heading error relative to the lane direction (rad).
+Action: Box(-1, 1, (2,)): steering (+ is left) and throttle (+) / brake (-).
+Reward per physics tick: |v cos phi| - |v sin phi| - |v| |d|; -200 on a road departure or
+collision, +100 at the goal; the episode ends on either, or is truncated at a time limit.
+
+The physics runs at 30 Hz. With `action_repeat` k an env step holds the action for k ticks
+and returns the sum of their rewards.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from highway_env.road.road import Road
+
+from whydrive.config import EnvConfig
+from whydrive.env.ground_truth import PropIndex
+from whydrive.world.maneuver import Maneuver
+from whydrive.world.route import Route
+from whydrive.world.town import Town
+from whydrive.world.transforms import to_car_frame_2d
+from whydrive.world.vehicle import EgoCar
+
+DEPARTURE_REWARD = -200.0
+COLLISION_REWARD = -200.0
+GOAL_REWARD = 100.0
+GOAL_TOLERANCE_M = 1.0
+BRANCHES = ("straight", "left", "right")
+
+
+class TownDriveEnv(gym.Env):
+    """Drive a random A* route (seeded) through a town, from the paper's state vector."""
+
+    metadata = {"render_modes": [], "render_fps": 30}
+
+    def __init__(self, town: str | Town = "town01", config: EnvConfig | None = None,
+                 render_mode: str | None = None) -> None:
+        self.town = town if isinstance(town, Town) else Town.named(town)
+        self.config = config or EnvConfig()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} is not supported; expected one of "
+                             f"{self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        n = self.config.n_waypoints
+        reach = n * self.config.waypoint_spacing_m + 10.0
+        low = np.array([0.0, -5.0, -math.pi] + [-reach] * 2 * n, dtype=np.float32)
+        high = np.array([self.config.max_speed_mps, 5.0, math.pi] + [reach] * 2 * n,
+                        dtype=np.float32)
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.road = Road(network=self.town.network, vehicles=[], road_objects=[],
+                         record_history=False)
+        self.props = PropIndex(self.town)
+        self.route: Route | None = None
+        self.car: EgoCar | None = None
+        self._obs = np.zeros(3 + 2 * n, dtype=np.float32)
+        self._wp = np.zeros(2 * n)
+
+    # ---- gymnasium API ------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        cfg = self.config
+        options = options or {}
+        route = options.get("route")
+        if route is None:
+            route = Route.random(self.town, self.np_random, cfg.route_min_m, cfg.route_max_m)
+        self.route = route
+        self._sides = self.props.along(route)
+        speed = float(options.get("speed", self.np_random.uniform(*cfg.start_speed_mps)))
+        self.car = EgoCar(self.road, [route.x[0], route.y[0]], float(route.heading[0]), speed)
+        self.road.vehicles = [self.car]
+        self.i = 0
+        self.t = 0.0
+        self.steps = 0
+        self.time_limit_s = route.length / cfg.time_limit_mean_speed_mps + 20.0
+        self._steer = 0.0
+        self._throttle = 0.0
+        self._d, self._phi = 0.0, 0.0
+        self.outcome = "running"
+        self.episode_reward = 0.0
+        return self._observe(), self._info()
+
+    def step(self, action):
+        cfg = self.config
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        steer = min(max(float(a[0]), -1.0), 1.0)
+        throttle = min(max(float(a[1]), -1.0), 1.0)
+        self._steer, self._throttle = steer, throttle
+        accel = throttle * (cfg.max_accel_mps2 if throttle >= 0 else cfg.max_brake_mps2)
+        car, route = self.car, self.route
+        car.action = {"steering": steer * cfg.max_steer_rad, "acceleration": accel}
+        reward = 0.0
+        terminated = truncated = False
+        for _ in range(cfg.action_repeat):
+            car.step(cfg.dt_s)
+            if car.speed < 0.0:  # brakes stop the car; they never reverse it
+                car.speed = 0.0
+            elif car.speed > cfg.max_speed_mps:
+                car.speed = cfg.max_speed_mps
+            self.t += cfg.dt_s
+            x, y = car.position
+            self.i = route.track(x, y, self.i)
+            d, phi = route.frenet(x, y, car.heading, self.i)
+            self._d, self._phi = d, phi
+            v = car.speed
+            if abs(d) > cfg.departure_offset_m:
+                reward += DEPARTURE_REWARD
+                self.outcome, terminated = "departure", True
+            elif self.props.collides(x, y, car.heading, self.i, d, self._sides):
+                reward += COLLISION_REWARD
+                self.outcome, terminated = "collision", True
+            elif route.s[self.i] >= route.length - GOAL_TOLERANCE_M:
+                reward += GOAL_REWARD
+                self.outcome, terminated = "goal", True
+            else:
+                reward += abs(v * math.cos(phi)) - abs(v * math.sin(phi)) - abs(v) * abs(d)
+            if terminated:
+                break
+            if self.t >= self.time_limit_s:
+                self.outcome, truncated = "timeout", True
+                break
+        self.steps += 1
+        self.episode_reward += reward
+        return self._observe(), reward, terminated, truncated, self._info()
+
+    # ---- state, observation and ground truth -----------------------------------------------
+
+    def _observe(self) -> np.ndarray:
+        car, route, cfg = self.car, self.route, self.config
+        idx = route.waypoint_indices(self.i, cfg.n_waypoints, cfg.waypoint_spacing_m)
+        x, y = car.position
+        to_car_frame_2d(route.x[idx], route.y[idx], x, y, car.heading, self._wp)
+        obs = self._obs
+        obs[0] = car.speed
+        obs[1] = self._d
+        obs[2] = self._phi
+        obs[3:] = self._wp
+        return obs.copy()
+
+    def _info(self) -> dict[str, Any]:
+        """The ground truth later stages need, for the route point the car is at."""
+        route, car, i = self.route, self.car, self.i
+        lane = route.lanes[int(route.lane_index[i])]
+        branch = int(route.branch_code[i])
+        x, y = car.position
+        return {
+            "maneuver": Maneuver.from_code(int(route.maneuver[i])).value,
+            "lane": lane.id,
+            "element": lane.element,
+            "in_junction": bool(route.in_junction[i]),
+            "curvature": float(route.curvature[i]),
+            "curvature_ahead": route.curvature_ahead(i),
+            "junction_distance_m": float(route.junction_ahead_m[i]),
+            "junction_branch": BRANCHES[branch] if branch >= 0 else "none",
+            "prop_left_m": float(self._sides.left_m[i]),
+            "prop_right_m": float(self._sides.right_m[i]),
+            "speed_mps": float(car.speed),
+            "steering": self._steer,
+            "throttle": self._throttle,
+            "steering_rad": self._steer * self.config.max_steer_rad,
+            "d_m": float(self._d),
+            "phi_rad": float(self._phi),
+            "in_lane": abs(self._d) + car.WIDTH / 2 <= self.town.lane_width / 2,
+            "x": float(x),
+            "y": float(y),
+            "yaw": float(math.atan2(math.sin(car.heading), math.cos(car.heading))),
+            "t_s": self.t,
+            "progress_m": float(route.s[i]),
+            "route_length_m": route.length,
+            "outcome": self.outcome,
+            "is_success": self.outcome == "goal",
+        }

@@ -13,6 +13,7 @@ layout, tighter curves. town02 is for testing only; nothing trains on it.
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 from pathlib import Path
@@ -32,7 +33,7 @@ turn inside a junction has a radius of 8.25 m and the left turn 11.75 m."""
 
 
 def _path(*nodes: GridNode) -> list[tuple[GridNode, GridNode]]:
-    return [(a, b) for a, b in zip(nodes, nodes[1:], strict=False)]
+    return [(a, b) for a, b in itertools.pairwise(nodes)]
 
 
 def _line(a: GridNode, b: GridNode) -> list[tuple[GridNode, GridNode]]:
@@ -154,7 +155,7 @@ def build_town(name: str, edges: list[tuple[GridNode, GridNode]],
             chain = [j, nb]
             seen.add(frozenset((j, nb)))
             while g.degree(chain[-1]) == 2:
-                nxt = [m for m in sorted(g.neighbors(chain[-1])) if m != chain[-2]][0]
+                nxt = next(m for m in sorted(g.neighbors(chain[-1])) if m != chain[-2])
                 seen.add(frozenset((chain[-1], nxt)))
                 chain.append(nxt)
             chains.append(chain)

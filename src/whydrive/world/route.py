@@ -9,6 +9,7 @@ closest-lane lookup (which dominated step time in the prototype).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -72,8 +73,7 @@ def plan_lanes(town: Town, start: LanePosition, goal: LanePosition) -> list[Lane
         raise UnreachableGoal(f"town {town.name!r}: the goal on lane {goal.lane.id!r} cannot be "
                               f"reached from lane {start.lane.id!r}") from None
     lanes = [start.lane]
-    lanes += [town.lane_by_id[g.edges[a, b]["lane"]] for a, b in zip(points, points[1:],
-                                                                       strict=False)]
+    lanes += [town.lane_by_id[g.edges[a, b]["lane"]] for a, b in itertools.pairwise(points)]
     lanes.append(goal.lane)
     return lanes
 

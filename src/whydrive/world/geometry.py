@@ -119,7 +119,8 @@ def piece_from_dict(d: dict, where: str) -> Piece:
     """Build a piece from its JSON form; `where` names it in error messages."""
     kind = require(d, "kind", where)
     if kind == "straight":
-        return Straight(_point(require(d, "start", where), where), _point(require(d, "end", where), where))
+        return Straight(_point(require(d, "start", where), where),
+                        _point(require(d, "end", where), where))
     if kind == "arc":
         return Arc(
             _point(require(d, "center", where), where),

@@ -310,7 +310,10 @@ def generate_town(seed: int, size: int | tuple[int, int] = 5) -> Town:
         if any(d == 4 for _, d in g.degree()) or not any(d == 3 for _, d in g.degree()):
             continue
         spacing = (rng.choice((60.0, 70.0, 80.0)), rng.choice((55.0, 60.0, 70.0)))
-        radii = tuple(sorted(rng.sample((10.0, 12.0, 15.0, 18.0, 22.0, 26.0, 30.0), 3)))
+        # Two curves can share one block side, so each radius fits half of it.
+        r_max = min(spacing) / 2 - 1.0
+        radii = tuple(sorted(rng.sample([r for r in (10.0, 12.0, 15.0, 18.0, 22.0, 26.0, 30.0)
+                                         if r <= r_max], 3)))
         town = build_town(f"generated-{seed}-{cols}x{rows}", list(g.edges()), spacing, radii,
                           seed)
         if nx.is_strongly_connected(town.graph):

@@ -23,6 +23,9 @@ from whydrive.world.town import Lane, Town
 SAMPLE_M = 0.5
 """Spacing of the route line's samples (metres)."""
 
+CURVATURE_HORIZON_M = 15.0
+"""Horizon of the signed curvature ahead reported in the env's ground truth."""
+
 JUNCTION_BRANCH = {
     Maneuver.GO_STRAIGHT: "straight",
     Maneuver.TURN_LEFT_AT_JUNCTION: "left",
@@ -116,7 +119,9 @@ class Route:
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.length = float(self.s[-1])
         self._lists = (xs, ys, hs)
+        self._wp_offsets: dict = {}
         self._junction_lookahead()
+        self._curvature_lookahead()
 
     def _junction_lookahead(self) -> None:
         n = len(self.x)
@@ -207,10 +212,20 @@ class Route:
         return d, wrap_angle(yaw - h)
 
     def waypoint_indices(self, i: int, n: int, spacing_m: float) -> np.ndarray:
-        step = int(round(spacing_m / SAMPLE_M))
-        return np.minimum(i + step * np.arange(1, n + 1), len(self.x) - 1)
+        key = (n, spacing_m)
+        offsets = self._wp_offsets.get(key)
+        if offsets is None:
+            offsets = round(spacing_m / SAMPLE_M) * np.arange(1, n + 1)
+            self._wp_offsets[key] = offsets
+        return np.minimum(i + offsets, len(self.x) - 1)
 
-    def curvature_ahead(self, i: int, horizon_m: float = 15.0) -> float:
-        """Mean signed curvature (1/m) over the next `horizon_m` metres."""
-        j = min(i + int(horizon_m / SAMPLE_M), len(self.x) - 1)
-        return float(self.curvature[i:j + 1].mean())
+    def curvature_ahead(self, i: int) -> float:
+        """Mean signed curvature (1/m) over the next `CURVATURE_HORIZON_M` metres."""
+        return self._curv_ahead[i]
+
+    def _curvature_lookahead(self) -> None:
+        n = len(self.x)
+        w = int(CURVATURE_HORIZON_M / SAMPLE_M)
+        csum = np.concatenate([[0.0], np.cumsum(self.curvature)])
+        j = np.minimum(np.arange(n) + w, n - 1)
+        self._curv_ahead = ((csum[j + 1] - csum[:n]) / (j + 1 - np.arange(n))).tolist()

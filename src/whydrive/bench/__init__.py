@@ -1,0 +1,1 @@
+"""Measured figures, each printed as JSON by `whydrive bench ...` and benchmarks/*.py."""

@@ -1,0 +1,188 @@
+"""`whydrive <stage> <verb>`: parse, call one stage function, print.
+
+Heavy stages are imported inside their commands, so `whydrive --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(no_args_is_help=True, add_completion=False,
+                  help="whydrive: explain what a self-driving car does and why.")
+town_app = typer.Typer(no_args_is_help=True, help="Towns: show, view, export, stats.")
+driver_app = typer.Typer(no_args_is_help=True, help="Drivers: evaluate the expert or the agent.")
+agent_app = typer.Typer(no_args_is_help=True, help="The DDPG agent: train.")
+bench_app = typer.Typer(no_args_is_help=True, help="Measured figures, printed as JSON.")
+app.add_typer(town_app, name="town")
+app.add_typer(driver_app, name="driver")
+app.add_typer(agent_app, name="agent")
+app.add_typer(bench_app, name="bench")
+
+TOWN_HELP = "town01, town02, a town .json file, or generated:SEED[:COLSxROWS]"
+
+
+def _fail(msg: str) -> None:
+    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+def _town(name: str):
+    from whydrive.world.town import Town
+
+    try:
+        return Town.named(name)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+
+
+# ---- town ---------------------------------------------------------------------------------
+
+
+@town_app.command("show")
+def town_show(name: str = typer.Argument(..., help=TOWN_HELP),
+              out: Path = typer.Option(..., "--out", help="PNG to write"),
+              route: bool = typer.Option(False, "--route", help="draw a random route"),
+              seed: int = typer.Option(0, "--seed", help="seed of the random route")) -> None:
+    """Bird's-eye picture of a town, optionally with a route coloured by maneuver."""
+    import numpy as np
+
+    from whydrive.sensors.birdseye import save_town_picture
+    from whydrive.world.route import Route
+
+    town = _town(name)
+    r = Route.random(town, np.random.default_rng(seed)) if route else None
+    save_town_picture(town, out, r)
+    typer.echo(f"wrote {out}" + (f" (route of {r.length:.0f} m)" if r else ""))
+
+
+@town_app.command("stats")
+def town_stats(name: str = typer.Argument(..., help=TOWN_HELP)) -> None:
+    """Junctions, curves, road length, props and maneuvers of a town, as JSON."""
+    typer.echo(json.dumps(_town(name).stats()))
+
+
+@town_app.command("export")
+def town_export(name: str = typer.Argument(..., help=TOWN_HELP),
+                out: Path = typer.Option(..., "--out", help="town JSON file to write")) -> None:
+    """Write a town as its versioned JSON file."""
+    _town(name).save(out)
+    typer.echo(f"wrote {out}")
+
+
+@town_app.command("view")
+def town_view(name: str = typer.Argument(..., help=TOWN_HELP),
+              out: Path = typer.Option(..., "--out", help="PNG to write"),
+              seed: int = typer.Option(0, "--seed", help="seed of the random route"),
+              at: float = typer.Option(0.0, "--at", help="metres along the route"),
+              width: int = typer.Option(640, "--width"),
+              height: int = typer.Option(480, "--height"),
+              appearance: str = typer.Option(None, "--appearance", help="preset name")) -> None:
+    """Render the first-person camera frame at a point of a random route."""
+    from PIL import Image
+
+    from whydrive.sensors.camera import render_route_frame
+
+    frame = render_route_frame(_town(name), seed, at, width=width, height=height,
+                               appearance=appearance)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(frame).save(out)
+    typer.echo(f"wrote {out}")
+
+
+# ---- drivers ------------------------------------------------------------------------------
+
+
+@driver_app.command("eval")
+def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or agent"),
+                model: Path = typer.Option(None, "--model", help="agent checkpoint directory"),
+                town: str = typer.Option("town01", "--town", help=TOWN_HELP),
+                routes: int = typer.Option(100, "--routes"),
+                seed: int = typer.Option(0, "--seed"),
+                as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
+    """Drive N random routes and report success, departures, collisions and mean speed."""
+    from whydrive.agent.evaluate import evaluate_driver
+
+    if driver == "expert":
+        from whydrive.agent.expert import ExpertDriver
+
+        def make_policy(env_config):
+            d = ExpertDriver(env_config)
+            return d.act, d.reset
+
+        env_config = None
+    elif driver == "agent":
+        if model is None:
+            _fail("--driver agent needs --model DIR (e.g. models/agent-town01)")
+        from whydrive.agent.policy import load_agent_policy
+
+        make_policy, env_config = load_agent_policy(model)
+    else:
+        _fail(f"--driver is {driver!r}, expected expert or agent")
+    from rich.progress import Progress
+
+    with Progress(transient=True, disable=as_json) as prog:
+        task = prog.add_task(f"{driver} on {town}", total=routes)
+        result = evaluate_driver(_town(town), make_policy, routes, seed, env_config,
+                                 progress=lambda k, res: prog.advance(task))
+    result["driver"] = driver
+    typer.echo(json.dumps(result))
+
+
+# ---- agent --------------------------------------------------------------------------------
+
+
+@agent_app.command("train")
+def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
+                episodes: int = typer.Option(500, "--episodes"),
+                seed: int = typer.Option(0, "--seed"),
+                out: Path = typer.Option(Path("runs/agent"), "--out"),
+                resume: bool = typer.Option(False, "--resume",
+                                            help="continue from the checkpoint in --out")) -> None:
+    """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
+    from whydrive.agent.train import AgentConfig, train_agent
+
+    if town == "town02":
+        _fail("town02 is the test town; nothing trains on it")
+    path = train_agent(AgentConfig(town=town, episodes=episodes, seed=seed), out, resume=resume)
+    typer.echo(f"checkpoint in {path}")
+
+
+# ---- benchmarks ---------------------------------------------------------------------------
+
+
+@bench_app.command("sim")
+def bench_sim(as_json: bool = typer.Option(True, "--json/--no-json"),
+              runs: int = typer.Option(5, "--runs")) -> None:
+    """State-only env steps per second on random town01 routes (median of runs)."""
+    from whydrive.bench.sim import sim_steps_per_s
+
+    typer.echo(json.dumps(sim_steps_per_s(runs=runs)))
+
+
+@bench_app.command("render")
+def bench_render(as_json: bool = typer.Option(True, "--json/--no-json"),
+                 runs: int = typer.Option(5, "--runs")) -> None:
+    """Camera frames per second at 640x480, full town scene, readback included."""
+    from whydrive.sensors.camera import benchmark_fps
+
+    typer.echo(json.dumps(benchmark_fps(runs=runs)))
+
+
+# ---- the demo -----------------------------------------------------------------------------
+
+
+@app.command("demo")
+def demo(out: Path = typer.Option(Path("out/demo"), "--out"),
+         seed: int = typer.Option(0, "--seed")) -> None:
+    """The end-to-end job on the embedded default (see README)."""
+    from whydrive.demo import run_demo
+
+    sys.exit(run_demo(out, seed))
+
+
+if __name__ == "__main__":
+    app()

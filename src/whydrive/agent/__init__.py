@@ -1,0 +1,1 @@
+"""Drivers: the DDPG agent and the reference (expert) driver; training and evaluation."""

@@ -119,7 +119,7 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
             _fail("--driver agent needs --model DIR (e.g. models/agent-town01)")
         from whydrive.agent.policy import load_agent_policy
 
-        make_policy, env_config = load_agent_policy(model)
+        make_policy, env_config = load_agent_policy(model), None
     else:
         _fail(f"--driver is {driver!r}, expected expert or agent")
     from rich.progress import Progress

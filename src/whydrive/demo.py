@@ -24,7 +24,7 @@ def _drive(town: Town, route: Route, driver: str):
     if driver == "agent":
         from whydrive.agent.policy import load_agent_policy
 
-        make_policy, env_config = load_agent_policy(AGENT_DIR)
+        make_policy, env_config = load_agent_policy(AGENT_DIR), None
     else:
         from whydrive.agent.expert import ExpertDriver
 

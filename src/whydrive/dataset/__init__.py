@@ -1,0 +1,1 @@
+"""Datasets of image-question-answer triplets about the car's actions."""

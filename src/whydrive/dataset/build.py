@@ -1,0 +1,196 @@
+"""Building datasets from drive logs: segment, check safety, sample, split, ask.
+
+A maneuver segment is a run of consecutive frames of one episode with one maneuver. It is
+safe when the car stays inside its lane throughout and the episode did not end in a
+departure or collision within `safety_margin_s` after it (paper, section 2: "only from
+stretches where the car followed its route without lane departure or collision").
+
+`size="paper"` gives the paper's split (PAPER.md s.2): train 5 segments x 10 consecutive
+frames per category from the training town (250 frames); test 20 frames per category, half
+from training-town episodes never used for training and half from town02 (100 frames).
+Any other size N keeps categories balanced: N/5 frames per category, 80% train.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from whydrive.config import to_dict
+from whydrive.dataset.layout import Sample, write_dataset
+from whydrive.dataset.protocols import PROTOCOLS, all_answers, questions_for
+from whydrive.drivelog.reader import DriveLog
+from whydrive.world.maneuver import MANEUVERS, Maneuver
+
+PAPER_TRAIN_SEGMENTS = 5
+PAPER_SEGMENT_FRAMES = 10
+PAPER_TEST_PER_CATEGORY = 20
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    protocol: str = "paper"
+    size: str = "paper"
+    """"paper" or a total number of frames."""
+    seed: int = 0
+    safety_margin_s: float = 2.0
+    train_town: str = "town01"
+    test_towns: tuple[str, ...] = ("town02",)
+    """Towns whose frames only ever go to the test split."""
+    test_episode_fraction: float = 0.2
+    """Share of training-town episodes held out for the test split."""
+    paraphrase: bool = True
+    """Also write `test_paraphrase`: the test frames asked with held-out templates."""
+
+
+def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
+    parts, sources = [], []
+    for i, d in enumerate(drives):
+        log = DriveLog(d)
+        df = log.frames()
+        if df.empty:
+            continue
+        df["drive"] = i
+        df["source"] = [str(log.root / p) for p in df["image"]]
+        parts.append(df)
+        sources.append({"path": str(Path(d)), "town": log.town, "seed": log.info["seed"],
+                        "driver": log.info["driver"], "episodes": len(log.episodes)})
+    if not parts:
+        raise ValueError("no finished episodes in the given drives")
+    return pd.concat(parts, ignore_index=True), sources
+
+
+def segments(frames: pd.DataFrame, margin_s: float) -> pd.DataFrame:
+    """Label every frame with its segment id and whether that segment is safe."""
+    df = frames.sort_values(["drive", "episode", "frame"]).reset_index(drop=True)
+    new = ((df["maneuver"] != df["maneuver"].shift()) | (df["episode"] != df["episode"].shift())
+           | (df["drive"] != df["drive"].shift()))
+    df["segment_index"] = new.cumsum() - 1
+    end_t = df.groupby(["drive", "episode"])["t_s"].transform("max")
+    bad_end = df["outcome"].isin(["departure", "collision"])
+    seg = df.groupby("segment_index")
+    seg_in_lane = seg["in_lane"].transform("all")
+    seg_last_t = seg["t_s"].transform("max")
+    near_bad = bad_end & (seg_last_t > end_t - margin_s)
+    df["safe"] = seg_in_lane & ~near_bad
+    df["segment"] = [f"{t}-d{d}-e{e}-s{s}" for t, d, e, s in
+                     zip(df["town"], df["drive"], df["episode"], df["segment_index"],
+                         strict=True)]
+    return df
+
+
+def _split_episodes(df: pd.DataFrame, cfg: BuildConfig, rng: np.random.Generator) -> pd.Series:
+    """'train', 'test' or 'none' per frame, by whole episodes."""
+    pool = pd.Series("none", index=df.index)
+    eps = df[["town", "drive", "episode"]].drop_duplicates()
+    for town, group in eps.groupby("town"):
+        keys = list(zip(group["drive"], group["episode"], strict=True))
+        if town in cfg.test_towns:
+            chosen_test = set(keys)
+        elif town == cfg.train_town or not cfg.test_towns:
+            order = rng.permutation(len(keys))
+            n_test = max(1, round(len(keys) * cfg.test_episode_fraction)) if len(keys) > 1 else 0
+            chosen_test = {keys[i] for i in order[:n_test]}
+        else:
+            chosen_test = set()
+        mask = df["town"] == town
+        is_test = [(d, e) in chosen_test for d, e in zip(df.loc[mask, "drive"],
+                                                          df.loc[mask, "episode"], strict=True)]
+        pool.loc[mask] = np.where(is_test, "test", "train" if town not in cfg.test_towns
+                                  else "none")
+    return pool
+
+
+def _sample_uniform(cands: pd.DataFrame, n: int, rng: np.random.Generator, what: str
+                    ) -> pd.DataFrame:
+    if len(cands) < n:
+        raise ValueError(f"only {len(cands)} safe frames for {what}, {n} needed: record more "
+                         f"routes")
+    idx = np.sort(rng.choice(len(cands), size=n, replace=False))
+    return cands.iloc[idx]
+
+
+def select_frames(df: pd.DataFrame, cfg: BuildConfig) -> pd.DataFrame:
+    rng = np.random.default_rng(cfg.seed)
+    df = df.copy()
+    df["pool"] = _split_episodes(df, cfg, rng)
+    safe = df[df["safe"]]
+    picked = []
+    if cfg.size == "paper":
+        for m in MANEUVERS:
+            train = safe[(safe["pool"] == "train") & (safe["town"] == cfg.train_town)
+                         & (safe["maneuver"] == m.value)]
+            lengths = train.groupby("segment").size()
+            long_enough = [s for s in lengths.index if lengths[s] >= PAPER_SEGMENT_FRAMES]
+            if len(long_enough) < PAPER_TRAIN_SEGMENTS:
+                raise ValueError(f"only {len(long_enough)} safe {m.value} segments of "
+                                 f"{PAPER_SEGMENT_FRAMES}+ frames in {cfg.train_town}, "
+                                 f"{PAPER_TRAIN_SEGMENTS} needed: record more routes")
+            # Prefer segments of different episodes, as the paper's come from one long drive.
+            order = [long_enough[i] for i in rng.permutation(len(long_enough))]
+            first_of_episode, rest, seen = [], [], set()
+            for s in order:
+                ep = s.rsplit("-s", 1)[0]
+                (rest if ep in seen else first_of_episode).append(s)
+                seen.add(ep)
+            for s in (first_of_episode + rest)[:PAPER_TRAIN_SEGMENTS]:
+                rows = train[train["segment"] == s]
+                start = int(rng.integers(0, len(rows) - PAPER_SEGMENT_FRAMES + 1))
+                picked.append(rows.iloc[start:start + PAPER_SEGMENT_FRAMES].assign(split="train"))
+            towns = [cfg.train_town, *cfg.test_towns]
+            per_town = _even(PAPER_TEST_PER_CATEGORY, len(towns))
+            for town, n in zip(towns, per_town, strict=True):
+                cands = safe[(safe["pool"] == "test") & (safe["town"] == town)
+                             & (safe["maneuver"] == m.value)]
+                picked.append(_sample_uniform(cands, n, rng, f"{m.value} test frames in "
+                                                             f"{town}").assign(split="test"))
+    else:
+        try:
+            total = int(cfg.size)
+        except ValueError:
+            raise ValueError(f"size is {cfg.size!r}, expected 'paper' or a number") from None
+        per_cat = total // len(MANEUVERS)
+        n_train = round(per_cat * (1 - cfg.test_episode_fraction))
+        test_towns = sorted({cfg.train_town, *cfg.test_towns} & set(safe["town"]))
+        for m in MANEUVERS:
+            cands = safe[(safe["pool"] == "train") & (safe["maneuver"] == m.value)]
+            picked.append(_sample_uniform(cands, n_train, rng, f"{m.value} train frames")
+                          .assign(split="train"))
+            for town, n in zip(test_towns, _even(per_cat - n_train, len(test_towns)),
+                               strict=True):
+                cands = safe[(safe["pool"] == "test") & (safe["town"] == town)
+                             & (safe["maneuver"] == m.value)]
+                picked.append(_sample_uniform(cands, n, rng, f"{m.value} test frames in "
+                                                             f"{town}").assign(split="test"))
+    return pd.concat(picked, ignore_index=True)
+
+
+def _even(n: int, k: int) -> list[int]:
+    return [n // k + (1 if i < n % k else 0) for i in range(k)]
+
+
+def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -> dict:
+    """Build a dataset from drive logs; returns the dataset card (counts)."""
+    if cfg.protocol not in PROTOCOLS:
+        raise ValueError(f"protocol is {cfg.protocol!r}, expected one of {', '.join(PROTOCOLS)}")
+    frames, sources = load_frames(drives)
+    chosen = select_frames(segments(frames, cfg.safety_margin_s), cfg)
+    samples = []
+    splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
+                                                    if cfg.paraphrase else [])
+    key = 0
+    for split, paraphrase in splits:
+        rows = chosen[chosen["split"] == ("test" if split == "test_paraphrase" else split)]
+        for r in rows.itertuples():
+            m = Maneuver(r.maneuver)
+            image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
+            s = Sample(split, Path(r.source), image, r.town, m.value, r.segment, key)
+            samples.append((s, questions_for(cfg.protocol, m, key, paraphrase)))
+            key += 1
+    info = {"protocol": cfg.protocol, "seed": cfg.seed, "size": cfg.size,
+            "config": to_dict(cfg), "sources": sources,
+            "label_source": "drive log ground truth (info['maneuver'])"}
+    return write_dataset(Path(out), samples, info, all_answers(cfg.protocol))

@@ -1,0 +1,180 @@
+"""The on-disk layout of a dataset, shared by `dataset build` and `dataset import-vqa-ad`.
+
+    meta/info.json                 format version, protocol, config, seed, sources
+    images/<town>/<name>.jpg       the frames (hard links to the drive's files when possible)
+    <split>.csv                    VQA-AD layout: Question_ID, Question, Type, Answer, Path
+                                   (relative to the dataset), plus Category, Town, Segment
+    vqa/<split>_questions.json     VQA v2-style questions
+    vqa/<split>_annotations.json   VQA v2-style annotations
+    answers.json                   the answer list (model classes), in a fixed order
+    vocab.json                     question vocabulary (lower-cased tokens, punctuation split)
+    card.json, card.md, examples.png   counts per category, split and town; example frames
+
+JSON is written with sorted keys and no timestamps, so the same inputs give the same bytes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import shutil
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from whydrive.dataset.protocols import QA
+from whydrive.world.maneuver import MANEUVERS
+
+DATASET_FORMAT = "whydrive.dataset"
+DATASET_VERSION = 1
+CSV_COLUMNS = ("Question_ID", "Question", "Type", "Answer", "Path", "Category", "Town",
+               "Segment", "PremiseTrue")
+TOKEN = re.compile(r"[a-z0-9]+(?:-[a-z0-9]+)*|[^\sa-z0-9]")
+
+
+def tokenize(text: str) -> list[str]:
+    """Lower-cased words with punctuation split off ("left?" -> "left", "?")."""
+    return TOKEN.findall(text.lower())
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One frame of a dataset, before its questions are asked."""
+
+    split: str
+    source: Path
+    image: str
+    """Path relative to the dataset root."""
+    town: str
+    category: str
+    segment: str
+    key: int
+    """Picks the question templates (spread evenly over the dataset)."""
+
+
+def _place_image(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists():
+        return
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+
+
+def _dump(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, ensure_ascii=False) + "\n")
+    os.replace(tmp, path)
+
+
+def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict,
+                  answers: list[str]) -> dict:
+    """Write images, CSVs, VQA v2 JSON, answer list, vocabulary and the card."""
+    root.mkdir(parents=True, exist_ok=True)
+    by_split: dict[str, list[tuple[Sample, list[QA]]]] = {}
+    for s, qas in samples:
+        by_split.setdefault(s.split, []).append((s, qas))
+    answer_set = list(answers)
+    for _, qas in samples:
+        for qa in qas:
+            if qa.answer not in answer_set:
+                answer_set.append(qa.answer)
+    vocab: Counter = Counter()
+    qid = 0
+    image_ids: dict[str, int] = {}
+    counts: dict = {}
+    for split in sorted(by_split):
+        rows, questions, annotations = [], [], []
+        for s, qas in by_split[split]:
+            _place_image(s.source, root / s.image)
+            image_id = image_ids.setdefault(s.image, len(image_ids))
+            c = counts.setdefault(split, {}).setdefault(s.town, {m.value: 0 for m in MANEUVERS})
+            c[s.category] = c.get(s.category, 0) + 1
+            for qa in qas:
+                qid += 1
+                vocab.update(tokenize(qa.question))
+                rows.append({"Question_ID": qid, "Question": qa.question, "Type": qa.qtype,
+                             "Answer": qa.answer, "Path": s.image, "Category": s.category,
+                             "Town": s.town, "Segment": s.segment,
+                             "PremiseTrue": int(qa.premise_true)})
+                questions.append({"image_id": image_id, "question": qa.question,
+                                  "question_id": qid, "image": s.image})
+                annotations.append({
+                    "question_id": qid, "image_id": image_id, "question_type": qa.qtype,
+                    "answer_type": "other", "multiple_choice_answer": qa.answer,
+                    "answers": [{"answer": qa.answer, "answer_confidence": "yes",
+                                 "answer_id": 1}],
+                    "category": s.category, "town": s.town, "segment": s.segment})
+        tmp = root / f"{split}.csv.tmp"
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, root / f"{split}.csv")
+        header = {"info": {"description": "whydrive VQA about the car's actions",
+                           "version": DATASET_VERSION}, "data_subtype": split,
+                  "task_type": "Open-Ended", "data_type": "whydrive"}
+        _dump(root / "vqa" / f"{split}_questions.json", {**header, "questions": questions})
+        _dump(root / "vqa" / f"{split}_annotations.json", {**header,
+                                                            "annotations": annotations})
+    _dump(root / "answers.json", answer_set)
+    _dump(root / "vocab.json", sorted(vocab))
+    card = {"counts": counts, "frames": len(samples),
+            "questions": qid, "answers": len(answer_set)}
+    _dump(root / "card.json", card)
+    _dump(root / "meta" / "info.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
+                                        **info})
+    _write_card(root, card, info, by_split)
+    return card
+
+
+def _write_card(root: Path, card: dict, info: dict, by_split) -> None:
+    lines = [f"# Dataset card: {root.name}", "",
+             f"Protocol `{info.get('protocol')}`, seed {info.get('seed')}, "
+             f"{card['frames']} frames, {card['questions']} questions, "
+             f"{card['answers']} answers.", "",
+             "| split | town | " + " | ".join(m.value for m in MANEUVERS) + " |",
+             "|---|---|" + "---|" * len(MANEUVERS)]
+    for split, towns in sorted(card["counts"].items()):
+        for town, c in sorted(towns.items()):
+            lines.append(f"| {split} | {town} | "
+                         + " | ".join(str(c.get(m.value, 0)) for m in MANEUVERS) + " |")
+    lines += ["", "![examples](examples.png)", ""]
+    (root / "card.md").write_text("\n".join(lines))
+    _examples_png(root, by_split)
+
+
+def _examples_png(root: Path, by_split) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    per_cat: dict[str, list] = {m.value: [] for m in MANEUVERS}
+    for split in sorted(by_split):
+        for s, _ in by_split[split]:
+            if len(per_cat.get(s.category, [])) < 4:
+                per_cat.setdefault(s.category, []).append(s)
+    cols = 4
+    fig, axes = plt.subplots(len(MANEUVERS), cols, figsize=(cols * 2.4, len(MANEUVERS) * 1.9))
+    for r, m in enumerate(MANEUVERS):
+        for c in range(cols):
+            ax = axes[r][c]
+            ax.axis("off")
+            items = per_cat[m.value]
+            if c < len(items):
+                img = Image.open(root / items[c].image)
+                img.thumbnail((320, 240))
+                ax.imshow(img)
+                ax.set_title(f"{items[c].town} {items[c].split}", fontsize=6)
+            if c == 0:
+                ax.text(-0.05, 0.5, m.value.replace("_", " "), transform=ax.transAxes,
+                        fontsize=7, ha="right", va="center")
+    fig.tight_layout()
+    fig.savefig(root / "examples.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,148 @@
+"""Writing drive logs: per episode an MP4, the frames as JPEG, and a Parquet table.
+
+Layout of a drive log directory (paths are the templates below):
+
+    meta/info.json                      format version, town, seed, driver, config
+    meta/episodes/episode_000007.json   written last, when an episode is complete
+    data/episode_000007.parquet         one row per frame: time, pose, action, truth
+    videos/episode_000007.mp4           H.264, 30 frames/s
+    frames/episode_000007/000123.jpg
+
+An episode exists for readers only once its `meta/episodes/*.json` is in place (written
+to a temporary name, then renamed), so a killed drive leaves every finished episode
+readable, and the next run with the same arguments redoes only the unfinished ones.
+The narrow API follows LeRobot's dataset writer: create, add_frame, save_episode, finalize.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image
+
+DRIVELOG_FORMAT = "whydrive.drivelog"
+DRIVELOG_VERSION = 1
+INFO_PATH = "meta/info.json"
+EPISODE_META_PATH = "meta/episodes/episode_{episode:06d}.json"
+EPISODE_DATA_PATH = "data/episode_{episode:06d}.parquet"
+EPISODE_VIDEO_PATH = "videos/episode_{episode:06d}.mp4"
+EPISODE_FRAMES_DIR = "frames/episode_{episode:06d}"
+FRAME_NAME = "{frame:06d}.jpg"
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+class DriveLogWriter:
+    """Writes one drive log; several writers (one per worker process) may share a directory
+    as long as they write different episodes."""
+
+    def __init__(self, root: Path, info: dict, jpeg_quality: int = 90,
+                 video: bool = True) -> None:
+        self.root = Path(root)
+        self.info = info
+        self.jpeg_quality = jpeg_quality
+        self.video = video
+        self._episode: int | None = None
+        self._rows: list[dict] = []
+        self._video_writer = None
+
+    @classmethod
+    def create(cls, root: str | Path, info: dict, **kwargs) -> DriveLogWriter:
+        """Open `root` for writing. An existing log must have been made with the same info
+        (so that resuming cannot mix two different drives)."""
+        root = Path(root)
+        info = {"format": DRIVELOG_FORMAT, "version": DRIVELOG_VERSION, **info}
+        path = root / INFO_PATH
+        if path.exists():
+            old = json.loads(path.read_text())
+            if old != json.loads(json.dumps(info)):
+                diff = sorted(k for k in set(old) | set(info) if old.get(k) != info.get(k))
+                raise ValueError(f"{path}: this directory holds a different drive (field "
+                                 f"{diff[0]!r} differs); choose another --out")
+        else:
+            write_json_atomic(path, info)
+        return cls(root, info, **kwargs)
+
+    def done_episodes(self) -> set[int]:
+        d = self.root / "meta" / "episodes"
+        return {int(p.stem.split("_")[1]) for p in d.glob("episode_*.json")} if d.exists() \
+            else set()
+
+    def start_episode(self, episode: int) -> None:
+        """Begin an episode, clearing what an interrupted earlier attempt left of it."""
+        self._episode = episode
+        self._rows = []
+        frames_dir = self.root / EPISODE_FRAMES_DIR.format(episode=episode)
+        if frames_dir.exists():
+            shutil.rmtree(frames_dir)
+        frames_dir.mkdir(parents=True)
+        for tmpl in (EPISODE_DATA_PATH, EPISODE_VIDEO_PATH):
+            (self.root / tmpl.format(episode=episode)).unlink(missing_ok=True)
+        if self.video:
+            vpath = self.root / EPISODE_VIDEO_PATH.format(episode=episode)
+            vpath.parent.mkdir(parents=True, exist_ok=True)
+            self._video_path = vpath
+            self._video_writer = None  # opened at the first frame, when its size is known
+
+    def add_frame(self, frame: np.ndarray, row: dict) -> None:
+        """Append one camera frame (H, W, 3 uint8) and its table row."""
+        if self._episode is None:
+            raise RuntimeError("add_frame before start_episode")
+        k = len(self._rows)
+        name = FRAME_NAME.format(frame=k)
+        rel = f"{EPISODE_FRAMES_DIR.format(episode=self._episode)}/{name}"
+        Image.fromarray(frame).save(self.root / rel, quality=self.jpeg_quality)
+        if self.video:
+            if self._video_writer is None:
+                import imageio_ffmpeg
+
+                h, w = frame.shape[:2]
+                self._video_writer = imageio_ffmpeg.write_frames(
+                    str(self._video_path), (w, h), fps=self.info.get("fps", 30),
+                    codec="libx264", pix_fmt_in="rgb24", quality=6, macro_block_size=8,
+                    ffmpeg_log_level="error", output_params=["-preset", "veryfast"])
+                self._video_writer.send(None)
+            self._video_writer.send(np.ascontiguousarray(frame))
+        self._rows.append({"episode": self._episode, "frame": k, "image": rel, **row})
+
+    def save_episode(self, summary: dict) -> dict:
+        """Close the episode: table, video, then the episode record that makes it visible."""
+        ep = self._episode
+        if ep is None:
+            raise RuntimeError("save_episode before start_episode")
+        if self._video_writer is not None:
+            self._video_writer.close()
+            self._video_writer = None
+        table = pa.Table.from_pylist(self._rows)
+        data_path = self.root / EPISODE_DATA_PATH.format(episode=ep)
+        data_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = data_path.with_suffix(".parquet.tmp")
+        pq.write_table(table, tmp)
+        os.replace(tmp, data_path)
+        record = {"episode": ep, "frames": len(self._rows),
+                  "data": EPISODE_DATA_PATH.format(episode=ep),
+                  "video": EPISODE_VIDEO_PATH.format(episode=ep) if self.video else None,
+                  "frames_dir": EPISODE_FRAMES_DIR.format(episode=ep), **summary}
+        write_json_atomic(self.root / EPISODE_META_PATH.format(episode=ep), record)
+        self._episode = None
+        self._rows = []
+        return record
+
+    def finalize(self) -> None:
+        if self._video_writer is not None:
+            self._video_writer.close()
+            self._video_writer = None

@@ -17,10 +17,12 @@ town_app = typer.Typer(no_args_is_help=True, help="Towns: show, view, export, st
 driver_app = typer.Typer(no_args_is_help=True, help="Drivers: evaluate the expert or the agent.")
 agent_app = typer.Typer(no_args_is_help=True, help="The DDPG agent: train.")
 bench_app = typer.Typer(no_args_is_help=True, help="Measured figures, printed as JSON.")
+dataset_app = typer.Typer(no_args_is_help=True, help="Datasets: build from drives, import VQA-AD.")
 app.add_typer(town_app, name="town")
 app.add_typer(driver_app, name="driver")
 app.add_typer(agent_app, name="agent")
 app.add_typer(bench_app, name="bench")
+app.add_typer(dataset_app, name="dataset")
 
 TOWN_HELP = "town01, town02, a town .json file, or generated:SEED[:COLSxROWS]"
 
@@ -149,6 +151,75 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         _fail("town02 is the test town; nothing trains on it")
     path = train_agent(AgentConfig(town=town, episodes=episodes, seed=seed), out, resume=resume)
     typer.echo(f"checkpoint in {path}")
+
+
+# ---- drives and datasets ------------------------------------------------------------------
+
+
+@app.command("drive")
+def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
+          driver: str = typer.Option("agent", "--driver", help="agent or expert"),
+          model: str = typer.Option(None, "--model", help="agent checkpoint directory"),
+          routes: int = typer.Option(10, "--routes"),
+          seed: int = typer.Option(0, "--seed"),
+          out: Path = typer.Option(..., "--out", help="drive log directory"),
+          workers: int = typer.Option(1, "--workers", help="parallel drive processes"),
+          width: int = typer.Option(640, "--width"),
+          height: int = typer.Option(480, "--height"),
+          appearance: str = typer.Option("random", "--appearance",
+                                         help="random (per episode) or a preset name"),
+          video: bool = typer.Option(True, "--video/--no-video", help="write MP4s")) -> None:
+    """Record drives: camera video and frames at 30 frames/s, and every step's truth.
+    Rerunning the same command resumes an interrupted drive."""
+    from whydrive.drivelog.record import DriveConfig, record_drives
+
+    if driver == "agent" and model is None:
+        model = "models/agent-town01"
+    cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
+                      routes=routes, seed=seed, width=width, height=height,
+                      appearance=appearance, video=video)
+    try:
+        result = record_drives(cfg, out, workers=workers)
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(json.dumps(result))
+
+
+@dataset_app.command("build")
+def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive log dirs"),
+                  protocol: str = typer.Option("paper", "--protocol",
+                                               help="paper, neutral or premise"),
+                  out: Path = typer.Option(..., "--out"),
+                  size: str = typer.Option("paper", "--size", help="paper or a frame count"),
+                  seed: int = typer.Option(0, "--seed")) -> None:
+    """Cut drives into safe maneuver segments, sample frames, ask and answer."""
+    from whydrive.dataset.build import BuildConfig, build_dataset
+
+    try:
+        card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size, seed=seed))
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(json.dumps({"out": str(out), **card}))
+
+
+@dataset_app.command("import-vqa-ad")
+def dataset_import(csv_file: Path = typer.Argument(..., help="VQA-AD annotation CSV"),
+                   images: Path = typer.Option(..., "--images", help="folder of the frames"),
+                   out: Path = typer.Option(..., "--out"),
+                   protocol: str = typer.Option("paper", "--protocol"),
+                   split: str = typer.Option("all", "--split")) -> None:
+    """Import the paper authors' annotation format as a whydrive dataset split."""
+    from whydrive.dataset.vqa_ad import import_vqa_ad
+
+    try:
+        card, report = import_vqa_ad(csv_file, images, out, protocol=protocol, split=split)
+    except ValueError as e:
+        _fail(str(e))
+    for r in report.rejected:
+        typer.secho(f"{csv_file}:{r['line']}: rejected: {r['reason']}", err=True,
+                    fg=typer.colors.YELLOW)
+    typer.echo(json.dumps({"rows": report.rows, "imported": report.imported,
+                           "rejected": len(report.rejected), "out": str(out)}))
 
 
 # ---- benchmarks ---------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import queue as queue_mod
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,7 +156,7 @@ def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,
                     break
                 try:
                     k, n = queue.get(timeout=1.0)
-                except Exception:  # noqa: BLE001 (queue.Empty under spawn)
+                except queue_mod.Empty:
                     continue
                 if n < 0:
                     done += 1

@@ -59,7 +59,7 @@ WHY_ACTION = (("Why is the car {a}?", "Why is the vehicle {a}?",
                "For what reason is the car {a}?"),
               ("How come the car is {a}?", "What is the reason the ego vehicle is {a}?"))
 NEUTRAL = {
-    "what": (("What is the car doing?", "What is the vehicle doing right now?",
+    "what": (("What is the car doing?", "What is the vehicle doing at the moment?",
               "What action is the car taking?"),
              ("Describe what the car is doing.", "Which maneuver is the ego vehicle performing?")),
     "why": (("Why is the car doing this?", "Why is the car moving this way?",

@@ -28,6 +28,8 @@ from whydrive.world.maneuver import MANEUVERS, Maneuver
 PAPER_TRAIN_SEGMENTS = 5
 PAPER_SEGMENT_FRAMES = 10
 PAPER_TEST_PER_CATEGORY = 20
+PREV_OFFSET_FRAMES = 3
+"""The previous frame kept beside each sample: 0.1 s earlier at 30 frames/s."""
 
 
 @dataclass(frozen=True)
@@ -181,13 +183,19 @@ def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -
     samples = []
     splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
                                                     if cfg.paraphrase else [])
+    source_of = {(d, e, f): src for d, e, f, src in
+                 zip(frames["drive"], frames["episode"], frames["frame"], frames["source"],
+                     strict=True)}
     key = 0
     for split, paraphrase in splits:
         rows = chosen[chosen["split"] == ("test" if split == "test_paraphrase" else split)]
         for r in rows.itertuples():
             m = Maneuver(r.maneuver)
             image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
-            s = Sample(split, Path(r.source), image, r.town, m.value, r.segment, key)
+            prev = max(0, r.frame - PREV_OFFSET_FRAMES)
+            prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
+            s = Sample(split, Path(r.source), image, r.town, m.value, r.segment, key,
+                       Path(source_of[(r.drive, r.episode, prev)]), prev_image)
             samples.append((s, questions_for(cfg.protocol, m, key, paraphrase)))
             key += 1
     info = {"protocol": cfg.protocol, "seed": cfg.seed, "size": cfg.size,

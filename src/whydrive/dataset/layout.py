@@ -30,7 +30,7 @@ from whydrive.world.maneuver import MANEUVERS
 DATASET_FORMAT = "whydrive.dataset"
 DATASET_VERSION = 1
 CSV_COLUMNS = ("Question_ID", "Question", "Type", "Answer", "Path", "Category", "Town",
-               "Segment", "PremiseTrue")
+               "Segment", "PremiseTrue", "PrevPath")
 TOKEN = re.compile(r"[a-z0-9]+(?:-[a-z0-9]+)*|[^\sa-z0-9]")
 
 
@@ -52,6 +52,9 @@ class Sample:
     segment: str
     key: int
     """Picks the question templates (spread evenly over the dataset)."""
+    prev_source: Path | None = None
+    prev_image: str | None = None
+    """The frame a tenth of a second earlier (30 frames/s: 3 frames), for motion."""
 
 
 def _place_image(src: Path, dst: Path) -> None:
@@ -91,6 +94,8 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
         rows, questions, annotations = [], [], []
         for s, qas in by_split[split]:
             _place_image(s.source, root / s.image)
+            if s.prev_source is not None and s.prev_image is not None:
+                _place_image(s.prev_source, root / s.prev_image)
             image_id = image_ids.setdefault(s.image, len(image_ids))
             c = counts.setdefault(split, {}).setdefault(s.town, {m.value: 0 for m in MANEUVERS})
             c[s.category] = c.get(s.category, 0) + 1
@@ -100,7 +105,8 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
                 rows.append({"Question_ID": qid, "Question": qa.question, "Type": qa.qtype,
                              "Answer": qa.answer, "Path": s.image, "Category": s.category,
                              "Town": s.town, "Segment": s.segment,
-                             "PremiseTrue": int(qa.premise_true)})
+                             "PremiseTrue": int(qa.premise_true),
+                             "PrevPath": s.prev_image or ""})
                 questions.append({"image_id": image_id, "question": qa.question,
                                   "question_id": qid, "image": s.image})
                 annotations.append({

@@ -52,6 +52,16 @@ def segment_of(name: str) -> str:
     return m.group(1) if m else stem
 
 
+def _previous_frame(src: Path, by_name: dict[str, Path]) -> Path:
+    """The segment's previous frame ('..._frame3' -> '..._frame2'), or the frame itself."""
+    m = re.match(r"(.*frame)(\d+)$", src.stem, flags=re.IGNORECASE)
+    if m and int(m.group(2)) > 1:
+        prev = by_name.get(f"{m.group(1)}{int(m.group(2)) - 1}{src.suffix}".lower())
+        if prev is not None:
+            return prev
+    return src
+
+
 @dataclass(frozen=True)
 class ImportReport:
     rows: int
@@ -104,7 +114,9 @@ def import_vqa_ad(csv_path: str | Path, images: str | Path, out: str | Path,
                              "reason": reason})
             continue
         image = f"images/{town}/{src.name}"
-        s = Sample(split, src, image, town, category.value, segment_of(src.name), i)
+        prev = _previous_frame(src, by_name)
+        s = Sample(split, src, image, town, category.value, segment_of(src.name), i, prev,
+                   f"images/{town}/{prev.name}")
         if protocol == "paper":
             qas = [QA(question, answer, r.get("Type", "").strip() or "Causal")]
         else:

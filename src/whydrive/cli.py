@@ -17,12 +17,14 @@ town_app = typer.Typer(no_args_is_help=True, help="Towns: show, view, export, st
 driver_app = typer.Typer(no_args_is_help=True, help="Drivers: evaluate the expert or the agent.")
 agent_app = typer.Typer(no_args_is_help=True, help="The DDPG agent: train.")
 bench_app = typer.Typer(no_args_is_help=True, help="Measured figures, printed as JSON.")
+vqa_app = typer.Typer(no_args_is_help=True, help="VQA: train, evaluate, ask.")
 dataset_app = typer.Typer(no_args_is_help=True, help="Datasets: build from drives, import VQA-AD.")
 app.add_typer(town_app, name="town")
 app.add_typer(driver_app, name="driver")
 app.add_typer(agent_app, name="agent")
 app.add_typer(bench_app, name="bench")
 app.add_typer(dataset_app, name="dataset")
+app.add_typer(vqa_app, name="vqa")
 
 TOWN_HELP = "town01, town02, a town .json file, or generated:SEED[:COLSxROWS]"
 
@@ -220,6 +222,103 @@ def dataset_import(csv_file: Path = typer.Argument(..., help="VQA-AD annotation 
                     fg=typer.colors.YELLOW)
     typer.echo(json.dumps({"rows": report.rows, "imported": report.imported,
                            "rejected": len(report.rejected), "out": str(out)}))
+
+
+# ---- VQA ----------------------------------------------------------------------------------
+
+
+def _torch_setup() -> None:
+    import torch
+
+    torch.set_flush_denormal(True)
+
+
+@vqa_app.command("train")
+def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory"),
+              model: str = typer.Option("paper", "--model", help="paper or strong"),
+              out: Path = typer.Option(..., "--out"),
+              split: str = typer.Option("train", "--split"),
+              seed: int = typer.Option(0, "--seed"),
+              epochs: int = typer.Option(60, "--epochs"),
+              image_encoder: str = typer.Option(None, "--image-encoder",
+                                                help="efficientnet-lite2 (default), "
+                                                     "efficientnet-lite0 or vgg19"),
+              vgg_weights: Path = typer.Option(None, "--vgg-weights",
+                                               help="local torchvision vgg19 state dict")) -> None:
+    """Train a VQA model on a dataset split (validation: whole segments; early stopping)."""
+    _torch_setup()
+    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+
+    kw = {}
+    if image_encoder:
+        kw["image_encoder"] = image_encoder
+    if vgg_weights:
+        kw["image_encoder"], kw["vgg_weights"] = "vgg19", str(vgg_weights)
+        kw["input_hw"] = (224, 224)
+    try:
+        ckpt = train_vqa(data, out, config_for(model, **kw),
+                         TrainConfig(split=split, seed=seed, epochs=epochs))
+    except ValueError as e:
+        _fail(str(e))
+    best = ckpt["history"][ckpt["best_epoch"]]
+    typer.echo(json.dumps({"out": str(out), "best_epoch": ckpt["best_epoch"],
+                           "val_accuracy": best.get("val_accuracy"),
+                           "temperature": ckpt["temperature"]}))
+
+
+@vqa_app.command("evaluate")
+def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
+                 data: Path = typer.Option(..., "--data"),
+                 split: str = typer.Option("test", "--split"),
+                 out: Path = typer.Option(None, "--out", help="report directory"),
+                 baselines: bool = typer.Option(True, "--baselines/--no-baselines"),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """Accuracy, per category (Table III), confusion, CI, ECE and baselines; a report."""
+    _torch_setup()
+    from whydrive.vqa.evaluate import evaluate_vqa
+
+    try:
+        res = evaluate_vqa(model, data, split, out, baselines=baselines, progress=not as_json)
+    except ValueError as e:
+        _fail(str(e))
+    keys = ("n", "accuracy", "per_category", "confusion", "ci95", "ece", "baselines",
+            "false_premise_corrected", "true_premise_answered")
+    typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
+
+
+@vqa_app.command("ask")
+def vqa_ask(model: Path = typer.Option(..., "--model"),
+            image: Path = typer.Option(None, "--image"),
+            question: str = typer.Option(None, "--question"),
+            batch: Path = typer.Option(None, "--batch", help='JSONL of {"image", "question"}'),
+            as_json: bool = typer.Option(False, "--json")) -> None:
+    """Top-5 answers with probabilities for an image and a question."""
+    _torch_setup()
+    from whydrive.vqa.encoders import load_rgb
+    from whydrive.vqa.explainer import Explainer
+
+    ex = Explainer(model)
+    if batch is not None:
+        for n, line in enumerate(batch.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                req = json.loads(line)
+                top = ex.explain(load_rgb(req["image"]), req["question"])
+            except (ValueError, KeyError, OSError) as e:
+                _fail(f"{batch}:{n}: {e}")
+            typer.echo(json.dumps({"top5": [{"answer": a.answer, "p": round(a.p, 6)}
+                                            for a in top]}))
+        return
+    if image is None or question is None:
+        _fail("give --image and --question, or --batch FILE.jsonl")
+    top = ex.explain(load_rgb(image), question)
+    if as_json:
+        typer.echo(json.dumps({"top5": [{"answer": a.answer, "p": round(a.p, 6)}
+                                        for a in top]}))
+    else:
+        for a in top:
+            typer.echo(f"{a.p:6.3f}  {a.answer}")
 
 
 # ---- benchmarks ---------------------------------------------------------------------------

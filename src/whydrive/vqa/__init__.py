@@ -1,0 +1,1 @@
+"""Visual question answering: encoders, models, training, evaluation, the Explainer."""

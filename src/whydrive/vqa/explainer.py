@@ -1,0 +1,72 @@
+"""The Explainer: a camera frame and a question in, the top answers with calibrated
+probabilities out. The dashboard, `vqa ask` and the faithfulness checks all go through it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from whydrive.vqa.data import Vocabulary
+from whydrive.vqa.encoders import SentenceEmbeddings, make_image_encoder
+from whydrive.vqa.models import ModelConfig
+from whydrive.vqa.train import CHECKPOINT_FILE, load_checkpoint
+
+
+@dataclass(frozen=True)
+class Answer:
+    answer: str
+    p: float
+
+
+class Explainer:
+    def __init__(self, model_dir: str | Path) -> None:
+        self.model_dir = Path(model_dir)
+        self.model, ckpt = load_checkpoint(self.model_dir)
+        self.ckpt = ckpt
+        self.config: ModelConfig = self.model.cfg
+        self.answers: list[str] = list(ckpt["answers"])
+        self.temperature = float(ckpt["temperature"])
+        self.vocab = Vocabulary([])
+        self.vocab.tokens = list(ckpt["vocab"])
+        self.vocab.index = {t: i for i, t in enumerate(self.vocab.tokens)}
+        cfg = self.config
+        self.encoder = make_image_encoder(cfg.image_encoder, tuple(cfg.input_hw), cfg.vgg_weights)
+        self.sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
+        file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
+        self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
+
+    def unknown_words(self, question: str) -> list[str]:
+        """Words the paper model has never seen (the strong model's encoder knows them)."""
+        return self.vocab.unknown_words(question) if self.config.kind == "paper" else []
+
+    @torch.no_grad()
+    def probabilities(self, frames: list[np.ndarray], questions: list[str],
+                      prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
+        """(N, n_answers) calibrated probabilities."""
+        cfg = self.config
+        if prev_frames is None:
+            prev_frames = frames
+        need_prev = cfg.kind == "strong" and cfg.use_prev_frame
+        pooled, grid = self.encoder.encode(list(frames) + (list(prev_frames) if need_prev
+                                                           else []))
+        n = len(frames)
+        batch = {"pooled": pooled[:n], "grid": grid[:n]}
+        if need_prev:
+            batch["prev_grid"] = grid[n:]
+        batch["tokens"], batch["lengths"] = self.vocab.batch(questions)
+        if self.sentences is not None:
+            batch["qvec"] = self.sentences(questions)
+        logits = self.model(batch) / self.temperature
+        return torch.softmax(logits, dim=1).numpy()
+
+    def explain(self, frame: np.ndarray, question: str, prev_frame: np.ndarray | None = None,
+                k: int = 5) -> list[Answer]:
+        p = self.probabilities([frame], [question], None if prev_frame is None
+                               else [prev_frame])[0]
+        top = np.argsort(-p)[:k]
+        return [Answer(self.answers[i], float(p[i])) for i in top]

@@ -1,0 +1,139 @@
+"""VQA models, each a composition of named parts: image encoder (frozen, features cached),
+question encoder, fusion, answer head.
+
+- `PaperVQA` (PAPER.md s.3): pooled image features -> 1024-d (linear, tanh, L2 norm);
+  word embedding + 2-layer LSTM (512) -> 1024-d question vector; element-wise product;
+  two hidden layers of 1000 tanh units with dropout 0.5; softmax over the answer list.
+- `StrongVQA`: keeps where things are in the frame. The feature grid is reduced by a 1x1
+  convolution and flattened, so "the road bends to the left" is a statement about the left
+  half of the grid; question-guided attention over the grid adds what the question asks
+  about; the difference to the previous frame adds the motion (the car's yaw rate); the
+  question comes from the MiniLM sentence encoder, so unseen phrasings land near known ones.
+
+`use_image` / `use_question` switch an input off (a learned constant takes its place), which
+gives the question-only and image-only baselines trained exactly the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from whydrive.vqa.encoders import LSTMQuestionEncoder
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    kind: str = "paper"
+    """paper or strong."""
+    image_encoder: str = "efficientnet-lite2"
+    input_hw: tuple[int, int] = (192, 256)
+    """Frames are resized to this (height, width) before the image encoder."""
+    vgg_weights: str | None = None
+    use_image: bool = True
+    use_question: bool = True
+    use_prev_frame: bool = True
+    """strong only: also look at the frame `prev_offset` frames earlier."""
+    prev_offset: int = 3
+    mirror_augment: bool = True
+    """strong only: train on mirrored frames too, with left and right swapped."""
+    embed_dim: int = 300
+    hidden: int = 1024
+    head_hidden: int = 1000
+    dropout: float = 0.5
+
+
+class PaperVQA(nn.Module):
+    def __init__(self, cfg: ModelConfig, image_channels: int, vocab_size: int,
+                 n_answers: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.image_proj = nn.Linear(image_channels, cfg.hidden)
+        self.question = LSTMQuestionEncoder(vocab_size, cfg.embed_dim, cfg.hidden // 2, 2)
+        self.question_proj = nn.Linear(self.question.out_dim, cfg.hidden)
+        self.null_image = nn.Parameter(torch.zeros(cfg.hidden))
+        self.null_question = nn.Parameter(torch.zeros(cfg.hidden))
+        self.head = nn.Sequential(
+            nn.Linear(cfg.hidden, cfg.head_hidden), nn.Tanh(), nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.head_hidden, cfg.head_hidden), nn.Tanh(), nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.head_hidden, n_answers))
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        b = batch["tokens"].shape[0]
+        if self.cfg.use_image:
+            v = F.normalize(torch.tanh(self.image_proj(batch["pooled"])), dim=1)
+        else:
+            v = torch.tanh(self.null_image).expand(b, -1)
+        if self.cfg.use_question:
+            q = torch.tanh(self.question_proj(self.question(batch["tokens"], batch["lengths"])))
+        else:
+            q = torch.tanh(self.null_question).expand(b, -1)
+        return self.head(v * q)
+
+
+class GridReducer(nn.Module):
+    """1x1 conv to a few channels, flattened in grid order: a layout vector."""
+
+    def __init__(self, channels: int, reduced: int, cells: int, out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(channels, reduced, 1)
+        self.fc = nn.Linear(reduced * cells, out)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.fc(torch.flatten(F.relu(self.conv(grid)), 1)))
+
+
+class QuestionAttention(nn.Module):
+    """Question-guided soft attention over grid cells (with position embeddings)."""
+
+    def __init__(self, channels: int, q_dim: int, cells: int, dim: int = 256,
+                 glimpses: int = 2) -> None:
+        super().__init__()
+        self.v = nn.Conv2d(channels, dim, 1)
+        self.pos = nn.Parameter(torch.zeros(1, dim, cells))
+        self.q = nn.Linear(q_dim, dim)
+        self.score = nn.Conv1d(dim, glimpses, 1)
+        self.out_dim = dim * glimpses
+
+    def forward(self, grid: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        v = torch.flatten(self.v(grid), 2) + self.pos  # (B, D, P)
+        a = self.score(torch.tanh(v + self.q(q).unsqueeze(2)))  # (B, G, P)
+        a = torch.softmax(a, dim=2)
+        return torch.flatten(torch.einsum("bgp,bdp->bgd", a, v), 1)
+
+
+class StrongVQA(nn.Module):
+    def __init__(self, cfg: ModelConfig, image_channels: int, grid_hw: tuple[int, int],
+                 q_dim: int, n_answers: int, dim: int = 512) -> None:
+        super().__init__()
+        self.cfg = cfg
+        cells = grid_hw[0] * grid_hw[1]
+        self.q_proj = nn.Sequential(nn.Linear(q_dim, dim), nn.ReLU())
+        self.layout = GridReducer(image_channels, 32, cells, dim)
+        self.attention = QuestionAttention(image_channels, dim, cells)
+        v_dim = dim + self.attention.out_dim
+        if cfg.use_prev_frame:
+            self.motion = GridReducer(image_channels, 16, cells, dim // 2)
+            v_dim += dim // 2
+        self.v_proj = nn.Sequential(nn.Linear(v_dim, dim), nn.ReLU())
+        self.null_image = nn.Parameter(torch.zeros(dim))
+        self.null_question = nn.Parameter(torch.zeros(q_dim))
+        self.head = nn.Sequential(nn.Dropout(0.3), nn.Linear(2 * dim, dim), nn.ReLU(),
+                                  nn.Dropout(0.3), nn.Linear(dim, n_answers))
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        qv = batch["qvec"] if self.cfg.use_question else \
+            self.null_question.expand(batch["qvec"].shape[0], -1)
+        q = self.q_proj(qv)
+        if self.cfg.use_image:
+            grid = batch["grid"]
+            parts = [self.layout(grid), self.attention(grid, q)]
+            if self.cfg.use_prev_frame:
+                parts.append(self.motion(grid - batch["prev_grid"]))
+            v = self.v_proj(torch.cat(parts, dim=1))
+        else:
+            v = self.null_image.expand(q.shape[0], -1)
+        return self.head(torch.cat([v * q, v], dim=1))

@@ -1,0 +1,273 @@
+"""Training VQA models on cached image features, with a validation split of whole segments,
+early stopping, temperature scaling, and a self-describing checkpoint.
+
+A checkpoint directory holds `model.pt`: weights, both configs, vocabulary, answer list,
+temperature, format version, seed and the dataset it was trained on. Loading one that does
+not match this code (format, version, config fields, tensor shapes) says so in one sentence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from whydrive.config import from_dict, to_dict
+from whydrive.vqa.data import FeatureCache, Item, Vocabulary, mirror_text, read_split
+from whydrive.vqa.encoders import SentenceEmbeddings, make_image_encoder
+from whydrive.vqa.models import ModelConfig, PaperVQA, StrongVQA
+
+CHECKPOINT_FORMAT = "whydrive.vqa"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_FILE = "model.pt"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    split: str = "train"
+    epochs: int = 60
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    patience: int = 8
+    """Epochs without a better validation loss before stopping."""
+    val_fraction: float = 0.2
+    """Share of each category's segments held out for validation (whole segments)."""
+    seed: int = 0
+
+
+def paper_config(**kw) -> ModelConfig:
+    return ModelConfig(kind="paper", use_prev_frame=False, mirror_augment=False, **kw)
+
+
+def strong_config(**kw) -> ModelConfig:
+    return ModelConfig(kind="strong", **kw)
+
+
+def config_for(kind: str, **kw) -> ModelConfig:
+    if kind == "paper":
+        return paper_config(**kw)
+    if kind == "strong":
+        return strong_config(**kw)
+    raise ValueError(f"model is {kind!r}, expected paper or strong")
+
+
+def split_segments(items: list[Item], fraction: float, seed: int) -> tuple[list, list]:
+    """(train, val) by whole segments, stratified by category."""
+    rng = random.Random(seed)
+    by_cat: dict[str, list[str]] = {}
+    for it in items:
+        segs = by_cat.setdefault(it.category, [])
+        if it.segment not in segs:
+            segs.append(it.segment)
+    val_segs = set()
+    for _cat, segs in sorted(by_cat.items()):
+        segs = sorted(segs)
+        rng.shuffle(segs)
+        n = round(len(segs) * fraction)
+        if fraction > 0 and len(segs) >= 2:
+            n = max(1, n)
+        val_segs.update(segs[:n])
+    return ([it for it in items if it.segment not in val_segs],
+            [it for it in items if it.segment in val_segs])
+
+
+@dataclass(frozen=True)
+class Example:
+    """An item as the model sees it, possibly mirrored."""
+
+    image: str
+    prev: str
+    question: str
+    answer: str
+    category: str
+
+
+def examples(items: list[Item], mirror: bool) -> list[Example]:
+    from whydrive.world.maneuver import Maneuver
+
+    out = [Example(i.image, i.prev_image, i.question, i.answer, i.category) for i in items]
+    if mirror:
+        out += [Example("mirror:" + i.image, "mirror:" + i.prev_image, mirror_text(i.question),
+                        mirror_text(i.answer), Maneuver(i.category).mirrored().value)
+                for i in items]
+    return out
+
+
+class Batcher:
+    """Turns examples into model inputs from the feature cache."""
+
+    def __init__(self, cfg: ModelConfig, cache: FeatureCache, vocab: Vocabulary,
+                 answers: list[str], sentences: SentenceEmbeddings | None) -> None:
+        self.cfg, self.cache, self.vocab = cfg, cache, vocab
+        self.answer_index = {a: i for i, a in enumerate(answers)}
+        self.sentences = sentences
+
+    def __call__(self, exs: list[Example]) -> dict:
+        pooled, grid = self.cache.get([e.image for e in exs])
+        batch = {"pooled": pooled, "grid": grid}
+        if self.cfg.kind == "strong" and self.cfg.use_prev_frame:
+            batch["prev_grid"] = self.cache.get([e.prev for e in exs])[1]
+        qs = [e.question for e in exs]
+        batch["tokens"], batch["lengths"] = self.vocab.batch(qs)
+        if self.sentences is not None:
+            batch["qvec"] = self.sentences(qs)
+        batch["target"] = torch.tensor([self.answer_index.get(e.answer, -100) for e in exs])
+        return batch
+
+
+def build_model(cfg: ModelConfig, channels: int, grid_hw: tuple[int, int], vocab: Vocabulary,
+                n_answers: int) -> nn.Module:
+    if cfg.kind == "paper":
+        return PaperVQA(cfg, channels, len(vocab.tokens), n_answers)
+    return StrongVQA(cfg, channels, grid_hw, SentenceEmbeddings.dim, n_answers)
+
+
+def _logits(model: nn.Module, batcher: Batcher, exs: list[Example], bs: int = 256):
+    model.eval()
+    outs, targets = [], []
+    with torch.no_grad():
+        for i in range(0, len(exs), bs):
+            b = batcher(exs[i:i + bs])
+            outs.append(model(b))
+            targets.append(b["target"])
+    return torch.cat(outs), torch.cat(targets)
+
+
+def fit_temperature(logits: torch.Tensor, targets: torch.Tensor) -> float:
+    """Temperature scaling (Guo et al. 2017) on held-out logits, for calibrated softmax."""
+    mask = targets >= 0
+    if mask.sum() < 5:
+        return 1.0
+    lg, tg = logits[mask], targets[mask]
+    best_t, best_nll = 1.0, float("inf")
+    for t in np.exp(np.linspace(math.log(0.05), math.log(10.0), 120)):
+        nll = F.cross_entropy(lg / float(t), tg).item()
+        if nll < best_nll:
+            best_t, best_nll = float(t), nll
+    return best_t
+
+
+def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig,
+              progress: bool = True, save: bool = True) -> dict:
+    """Train one model; returns the checkpoint dict (also saved to `out/model.pt`)."""
+    torch.manual_seed(tcfg.seed)
+    random.seed(tcfg.seed)
+    np.random.seed(tcfg.seed)
+    data, out = Path(data), Path(out)
+    items = read_split(data, tcfg.split)
+    answers = json.loads((data / "answers.json").read_text())
+    vocab = Vocabulary.from_questions([i.question for i in items])
+    encoder = make_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights)
+    cache = FeatureCache(data, encoder)
+    mirror = mcfg.kind == "strong" and mcfg.mirror_augment
+    train_items, val_items = split_segments(items, tcfg.val_fraction, tcfg.seed)
+    train_ex, val_ex = examples(train_items, mirror), examples(val_items, False)
+    need = {e.image for e in train_ex + val_ex}
+    if mcfg.kind == "strong" and mcfg.use_prev_frame:
+        need |= {e.prev for e in train_ex + val_ex}
+    cache.ensure(sorted(need), progress=progress)
+    grid_hw = tuple(cache.grid.shape[2:])
+    sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
+    batcher = Batcher(mcfg, cache, vocab, answers, sentences)
+    model = build_model(mcfg, encoder.channels, grid_hw, vocab, len(answers))
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    rng = random.Random(tcfg.seed)
+    best = {"val_loss": float("inf"), "epoch": -1, "state": None}
+    history = []
+    bar = tqdm(range(tcfg.epochs), desc=f"train {mcfg.kind}", disable=not progress)
+    for epoch in bar:
+        model.train()
+        order = list(range(len(train_ex)))
+        rng.shuffle(order)
+        total, n = 0.0, 0
+        for i in range(0, len(order), tcfg.batch_size):
+            b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]])
+            loss = F.cross_entropy(model(b), b["target"], ignore_index=-100)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(b["target"])
+            n += len(b["target"])
+        row = {"epoch": epoch, "train_loss": total / max(n, 1)}
+        if val_ex:
+            lg, tg = _logits(model, batcher, val_ex)
+            row["val_loss"] = F.cross_entropy(lg, tg, ignore_index=-100).item()
+            row["val_accuracy"] = (lg.argmax(1) == tg).float().mean().item()
+        else:
+            row["val_loss"] = row["train_loss"]
+        history.append(row)
+        bar.set_postfix(loss=f"{row['train_loss']:.3f}", val=f"{row['val_loss']:.3f}",
+                        acc=f"{row.get('val_accuracy', float('nan')):.3f}")
+        if row["val_loss"] < best["val_loss"] - 1e-5:
+            best = {"val_loss": row["val_loss"], "epoch": epoch,
+                    "state": {k: v.clone() for k, v in model.state_dict().items()}}
+        elif epoch - best["epoch"] >= tcfg.patience:
+            break
+    model.load_state_dict(best["state"])
+    temperature = fit_temperature(*_logits(model, batcher, val_ex)) if val_ex else 1.0
+    ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "model_config": to_dict(mcfg), "train_config": to_dict(tcfg),
+            "seed": tcfg.seed, "vocab": vocab.tokens, "answers": answers,
+            "image_channels": encoder.channels, "grid_hw": list(grid_hw),
+            "temperature": temperature, "state_dict": model.state_dict(),
+            "history": history, "best_epoch": best["epoch"], "dataset": str(data),
+            "train_items": len(train_items), "val_items": len(val_items)}
+    if save:
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / (CHECKPOINT_FILE + ".tmp")
+        torch.save(ckpt, tmp)
+        os.replace(tmp, out / CHECKPOINT_FILE)
+        (out / "config.json").write_text(json.dumps(
+            {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "seed",
+                                  "temperature", "best_epoch", "dataset", "history")},
+            indent=1))
+    return ckpt
+
+
+def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:
+    """The model and its checkpoint dict, from a directory or a model.pt file."""
+    path = Path(path)
+    file = path / CHECKPOINT_FILE if path.is_dir() else path
+    if not file.exists():
+        raise ValueError(f"{path}: no VQA checkpoint ({CHECKPOINT_FILE})")
+    ckpt = torch.load(file, map_location="cpu", weights_only=False)
+    return model_from_checkpoint(ckpt, str(file)), ckpt
+
+
+def model_from_checkpoint(ckpt: dict, where: str = "checkpoint") -> nn.Module:
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{where}: not a whydrive VQA checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{where}: checkpoint version {ckpt.get('version')!r} does not match "
+                         f"this code (version {CHECKPOINT_VERSION}); retrain it")
+    mcfg = from_dict(ModelConfig, ckpt["model_config"], where=f"{where}: model_config")
+    vocab = Vocabulary([])
+    vocab.tokens = list(ckpt["vocab"])
+    vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
+    model = build_model(mcfg, ckpt["image_channels"], tuple(ckpt["grid_hw"]), vocab,
+                        len(ckpt["answers"]))
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise ValueError(f"{where}: weights do not match this code's {mcfg.kind} model "
+                         f"({first})") from None
+    return model.eval()
+
+
+def baseline(cfg: ModelConfig, which: str) -> ModelConfig:
+    if which == "question_only":
+        return replace(cfg, use_image=False)
+    if which == "image_only":
+        return replace(cfg, use_question=False)
+    raise ValueError(which)

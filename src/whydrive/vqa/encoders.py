@@ -102,7 +102,8 @@ class VGG19Encoder(ImageEncoder):
     paper's), the last conv block (512 x 7 x 7) the grid."""
 
     def __init__(self, weights_path: str | os.PathLike | None = None,
-                 input_hw: tuple[int, int] = (224, 224)) -> None:
+                 input_hw: tuple[int, int] = (224, 224), width_divisor: int = 1) -> None:
+        """`width_divisor` > 1 thins every layer (same depth and layout), for tests."""
         super().__init__()
         layers: list[nn.Module] = []
         c = 3
@@ -110,17 +111,22 @@ class VGG19Encoder(ImageEncoder):
             if v == "M":
                 layers.append(nn.MaxPool2d(2, 2))
             else:
-                layers += [nn.Conv2d(c, v, 3, padding=1), nn.ReLU(inplace=True)]
-                c = v
+                layers += [nn.Conv2d(c, v // width_divisor, 3, padding=1), nn.ReLU(inplace=True)]
+                c = v // width_divisor
+        fc = 4096 // width_divisor
         self.features = nn.Sequential(*layers)
         self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
-        self.classifier = nn.Sequential(nn.Linear(512 * 7 * 7, 4096), nn.ReLU(True),
-                                        nn.Dropout(), nn.Linear(4096, 4096), nn.ReLU(True),
+        self.classifier = nn.Sequential(nn.Linear(c * 7 * 7, fc), nn.ReLU(True),
+                                        nn.Dropout(), nn.Linear(fc, fc), nn.ReLU(True),
                                         nn.Dropout())
         if weights_path is not None:
             state = torch.load(weights_path, map_location="cpu", weights_only=True)
             state = {k: v for k, v in state.items() if not k.startswith("classifier.6.")}
-            missing, unexpected = self.load_state_dict(state, strict=False)
+            try:
+                missing, unexpected = self.load_state_dict(state, strict=False)
+            except RuntimeError as e:
+                raise ValueError(f"VGG-19 weights {weights_path}: shapes do not match "
+                                 f"({str(e).splitlines()[1].strip()})") from None
             if missing or unexpected:
                 raise ValueError(f"VGG-19 weights {weights_path}: missing "
                                  f"{missing[:2]}, unexpected {unexpected[:2]}; expected "
@@ -129,7 +135,7 @@ class VGG19Encoder(ImageEncoder):
         for p in self.parameters():
             p.requires_grad_(False)
         self.name = "vgg19"
-        self.channels = 4096
+        self.channels = fc
         self.input_hw = tuple(input_hw)
 
     def _normalise(self, x: torch.Tensor) -> torch.Tensor:

@@ -68,7 +68,10 @@ class PaperVQA(nn.Module):
         else:
             v = torch.tanh(self.null_image).expand(b, -1)
         if self.cfg.use_question:
-            q = torch.tanh(self.question_proj(self.question(batch["tokens"], batch["lengths"])))
+            # Templates repeat: run the LSTM once per distinct question in the batch.
+            uniq, inverse = torch.unique(batch["tokens"], dim=0, return_inverse=True)
+            lengths = (uniq != 0).sum(dim=1)
+            q = torch.tanh(self.question_proj(self.question(uniq, lengths)))[inverse]
         else:
             q = torch.tanh(self.null_question).expand(b, -1)
         return self.head(v * q)

@@ -42,6 +42,8 @@ class TrainConfig:
     """Epochs without a better validation loss before stopping."""
     val_fraction: float = 0.2
     """Share of each category's segments held out for validation (whole segments)."""
+    min_steps_per_epoch: int = 20
+    """Small datasets (the paper's 250 frames) repeat within an epoch to reach this."""
     seed: int = 0
 
 
@@ -187,8 +189,11 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     bar = tqdm(range(tcfg.epochs), desc=f"train {mcfg.kind}", disable=not progress)
     for epoch in bar:
         model.train()
-        order = list(range(len(train_ex)))
-        rng.shuffle(order)
+        order: list[int] = []
+        while len(order) < max(len(train_ex), tcfg.min_steps_per_epoch * tcfg.batch_size):
+            chunk = list(range(len(train_ex)))
+            rng.shuffle(chunk)
+            order += chunk
         total, n = 0.0, 0
         for i in range(0, len(order), tcfg.batch_size):
             b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]])

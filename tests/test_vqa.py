@@ -1,0 +1,114 @@
+"""VQA on a small real subset of the authors' CARLA frames (copied at test time)."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from whydrive.dataset.vqa_ad import import_vqa_ad
+from whydrive.vqa.encoders import VGG19Encoder, load_rgb
+from whydrive.vqa.evaluate import expected_calibration_error, score, wilson
+from whydrive.vqa.explainer import Explainer
+from whydrive.vqa.train import TrainConfig, baseline, config_for, load_checkpoint, train_vqa
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "vqa-ad"
+CSV = SHARED / "VQA annotations" / "Autonomous_Driving_Question_Answering_Annotation_Training.csv"
+needs_shared = pytest.mark.skipif(not CSV.exists(), reason="../shared/datasets/vqa-ad absent")
+
+
+@pytest.fixture(scope="module")
+def small_vqa_ad(tmp_path_factory):
+    """Frames 1-4 of two segments per category (40 rows), imported with two protocols."""
+    root = tmp_path_factory.mktemp("vqa")
+    rows = list(csv.DictReader(CSV.open(encoding="utf-8-sig")))
+    keep = [r for r in rows if any(f"seg{s}_frame{f}." in r["Path"]
+                                   for s in (1, 2) for f in range(1, 5))]
+    sub = root / "sub.csv"
+    with sub.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+    import_vqa_ad(sub, SHARED / "Training Data", root / "paper", protocol="paper",
+                  split="train")
+    import_vqa_ad(sub, SHARED / "Training Data", root / "neutral", protocol="neutral",
+                  split="train")
+    return root
+
+
+@needs_shared
+def test_question_only_model_solves_the_paper_protocol(small_vqa_ad):
+    """PAPER.md s.6: each paper question names its action, so the question alone gives the
+    answer; a question-only model with a working tokenizer gets all of them."""
+    torch.manual_seed(0)
+    cfg = baseline(config_for("paper"), "question_only")
+    ck = train_vqa(small_vqa_ad / "paper", "", cfg, TrainConfig(epochs=15, val_fraction=0.0),
+                   progress=False, save=False)
+    from whydrive.vqa.data import read_split
+    from whydrive.vqa.evaluate import predict
+    from whydrive.vqa.train import model_from_checkpoint
+
+    items = read_split(small_vqa_ad / "paper", "train")
+    probs = predict(model_from_checkpoint(ck), ck, small_vqa_ad / "paper", items, False)
+    assert score(items, probs, ck["answers"])["accuracy"] == 1.0
+
+
+@needs_shared
+def test_checkpoint_explains_itself_and_answers(small_vqa_ad, tmp_path):
+    ck = train_vqa(small_vqa_ad / "neutral", tmp_path / "m", config_for("strong"),
+                   TrainConfig(epochs=3), progress=False)
+    assert (tmp_path / "m" / "model.pt").exists()
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert cfg["format"] == "whydrive.vqa" and cfg["seed"] == 0
+    model, loaded = load_checkpoint(tmp_path / "m")
+    assert loaded["answers"] == ck["answers"] and loaded["vocab"] == ck["vocab"]
+    ex = Explainer(tmp_path / "m")
+    frame = load_rgb(next((small_vqa_ad / "neutral" / "images").rglob("*.jpg")))
+    top = ex.explain(frame, "Why is the car doing this, please tell me?")
+    assert len(top) == 5
+    ps = [a.p for a in top]
+    assert ps == sorted(ps, reverse=True) and 0.0 < sum(ps) <= 1.0 + 1e-6
+    assert len(ex.checkpoint_hash) == 64
+
+
+@needs_shared
+def test_checkpoint_from_other_code_is_refused(small_vqa_ad, tmp_path):
+    ck = train_vqa(small_vqa_ad / "paper", tmp_path / "m", config_for("paper"),
+                   TrainConfig(epochs=1), progress=False)
+    ck["version"] = 99
+    torch.save(ck, tmp_path / "m" / "model.pt")
+    with pytest.raises(ValueError, match="does not match this code"):
+        load_checkpoint(tmp_path / "m")
+    ck["version"] = 1
+    ck["model_config"]["attention_heads"] = 4
+    torch.save(ck, tmp_path / "m" / "model.pt")
+    with pytest.raises(ValueError, match="unknown field 'attention_heads'"):
+        load_checkpoint(tmp_path / "m")
+
+
+def test_vgg19_loads_a_local_weights_file(tmp_path):
+    torch.manual_seed(0)
+    a = VGG19Encoder(width_divisor=16)
+    path = tmp_path / "vgg19.pth"
+    state = a.state_dict()
+    state["classifier.6.weight"] = torch.zeros(1000, 256)  # the ImageNet layer is dropped
+    torch.save(state, path)
+    b = VGG19Encoder(path, width_divisor=16)
+    frame = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
+    pa, ga = a.encode([frame])
+    pb, gb = b.encode([frame])
+    assert pa.shape == (1, 256) and ga.shape == (1, 32, 7, 7)
+    assert torch.allclose(pa, pb) and torch.allclose(ga, gb)
+    with pytest.raises(ValueError, match="VGG-19 weights"):
+        VGG19Encoder(path, width_divisor=8)
+
+
+def test_wilson_and_ece_hand_values():
+    lo, hi = wilson(80, 100)
+    assert lo == pytest.approx(0.7112, abs=1e-3) and hi == pytest.approx(0.8666, abs=1e-3)
+    conf = np.array([0.95, 0.95, 0.55, 0.55])
+    correct = np.array([1.0, 1.0, 1.0, 0.0])
+    ece, _ = expected_calibration_error(conf, correct)
+    assert ece == pytest.approx(0.5 * 0.05 + 0.5 * 0.05)

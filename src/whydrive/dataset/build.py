@@ -1,9 +1,10 @@
 """Building datasets from drive logs: segment, check safety, sample, split, ask.
 
 A maneuver segment is a run of consecutive frames of one episode with one maneuver. It is
-safe when the car stays inside its lane throughout and the episode did not end in a
-departure or collision within `safety_margin_s` after it (paper, section 2: "only from
-stretches where the car followed its route without lane departure or collision").
+safe when the episode did not end in a road departure or collision during it or within
+`safety_margin_s` after it (paper, section 2: "only from stretches where the car followed
+its route without lane departure or collision"). A departure ends an episode, so every
+frame before that margin was driven inside the lane.
 
 `size="paper"` gives the paper's split (PAPER.md s.2): train 5 segments x 10 consecutive
 frames per category from the training town (250 frames); test 20 frames per category, half
@@ -74,10 +75,9 @@ def segments(frames: pd.DataFrame, margin_s: float) -> pd.DataFrame:
     end_t = df.groupby(["drive", "episode"])["t_s"].transform("max")
     bad_end = df["outcome"].isin(["departure", "collision"])
     seg = df.groupby("segment_index")
-    seg_in_lane = seg["in_lane"].transform("all")
     seg_last_t = seg["t_s"].transform("max")
     near_bad = bad_end & (seg_last_t > end_t - margin_s)
-    df["safe"] = seg_in_lane & ~near_bad
+    df["safe"] = ~near_bad
     df["segment"] = [f"{t}-d{d}-e{e}-s{s}" for t, d, e, s in
                      zip(df["town"], df["drive"], df["episode"], df["segment_index"],
                          strict=True)]
@@ -93,9 +93,8 @@ def _split_episodes(df: pd.DataFrame, cfg: BuildConfig, rng: np.random.Generator
         if town in cfg.test_towns:
             chosen_test = set(keys)
         elif town == cfg.train_town or not cfg.test_towns:
-            order = rng.permutation(len(keys))
-            n_test = max(1, round(len(keys) * cfg.test_episode_fraction)) if len(keys) > 1 else 0
-            chosen_test = {keys[i] for i in order[:n_test]}
+            chosen_test = _choose_test_episodes(df[df["safe"] & (df["town"] == town)], keys,
+                                                cfg.test_episode_fraction, rng)
         else:
             chosen_test = set()
         mask = df["town"] == town
@@ -104,6 +103,29 @@ def _split_episodes(df: pd.DataFrame, cfg: BuildConfig, rng: np.random.Generator
         pool.loc[mask] = np.where(is_test, "test", "train" if town not in cfg.test_towns
                                   else "none")
     return pool
+
+
+def _choose_test_episodes(safe: pd.DataFrame, keys: list, fraction: float,
+                          rng: np.random.Generator) -> set:
+    """A seeded `fraction` of the episodes, grown until every maneuver that the town's
+    episodes have appears in the test episodes too (so both splits cover every category)."""
+    if len(keys) < 2:
+        return set()
+    cats_of = {k: set() for k in keys}
+    for d, e, m in zip(safe["drive"], safe["episode"], safe["maneuver"], strict=True):
+        cats_of[(d, e)].add(m)
+    order = [keys[i] for i in rng.permutation(len(keys))]
+    n_test = max(1, round(len(keys) * fraction))
+    test = set(order[:n_test])
+    def train_keeps(k) -> bool:
+        rest = [t for t in keys if t not in test and t != k]
+        return all(any(c in cats_of[t] for t in rest) for c in cats_of[k])
+
+    for k in order[n_test:]:
+        have = set().union(*(cats_of[t] for t in test))
+        if cats_of[k] - have and train_keeps(k):
+            test.add(k)
+    return test
 
 
 def _sample_uniform(cands: pd.DataFrame, n: int, rng: np.random.Generator, what: str

@@ -90,10 +90,13 @@ def _drive_worker(cfg: DriveConfig, out: str, episodes: list[int], queue) -> Non
             seed = cfg.episode_seed(k)
             look = (Appearance.random(seed) if cfg.appearance == "random"
                     else Appearance.preset(cfg.appearance))
-            if camera is None:
-                camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look)
-            else:
-                camera.set_appearance(look)
+            # The appearance is baked into the scene's vertex colours: a new look is a new
+            # scene (about a second, against minutes of frames per episode).
+            if camera is None or camera.appearance != look:
+                if camera is not None:
+                    camera.close()
+                camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
+                                seed=seed if cfg.appearance == "random" else 0)
             obs, info = env.reset(seed=seed)
             reset()
             writer.start_episode(k)

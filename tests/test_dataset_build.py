@@ -1,0 +1,94 @@
+"""The dataset builder on real recorded drives (small frames, to stay fast)."""
+
+import csv
+import json
+import re
+
+import pandas as pd
+import pytest
+
+from whydrive.dataset.build import BuildConfig, build_dataset
+from whydrive.drivelog import DriveLog
+from whydrive.drivelog.record import DriveConfig, record_drives
+from whydrive.world.maneuver import MANEUVERS
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    root = tmp_path_factory.mktemp("drives")
+    out = {}
+    for town, routes in (("town01", 20), ("town02", 12)):
+        cfg = DriveConfig(town=town, driver="expert", routes=routes, seed=7, width=64,
+                          height=48, appearance="noon", video=False, route_min_m=300,
+                          route_max_m=700)
+        record_drives(cfg, root / town, workers=2, progress=False)
+        out[town] = root / town
+    return out
+
+
+def rows(path):
+    return list(csv.DictReader(open(path)))
+
+
+def test_paper_split_counts_and_labels(drives, tmp_path):
+    card = build_dataset([drives["town01"], drives["town02"]], tmp_path / "ds",
+                         BuildConfig(protocol="paper", size="paper"))
+    train, test = rows(tmp_path / "ds" / "train.csv"), rows(tmp_path / "ds" / "test.csv")
+    assert len(train) == 250 and len(test) == 100
+    for m in MANEUVERS:
+        tr = [r for r in train if r["Category"] == m.value]
+        te = [r for r in test if r["Category"] == m.value]
+        assert len(tr) == 50 and len(te) == 20
+        assert {r["Town"] for r in tr} == {"town01"}
+        assert {r["Town"] for r in te} == {"town01", "town02"}
+        segs = {}
+        for r in tr:
+            segs.setdefault(r["Segment"], []).append(int(re.search(r"_(\d+)\.jpg$",
+                                                                   r["Path"]).group(1)))
+        assert len(segs) == 5
+        for frames in segs.values():  # 10 consecutive frames per segment
+            assert sorted(frames) == list(range(min(frames), min(frames) + 10))
+    # Every label is the drive log's ground truth for that frame.
+    logs = {i: DriveLog(d) for i, d in enumerate([drives["town01"], drives["town02"]])}
+    tables = {}
+    for r in train + test:
+        d, e, f = map(int, re.search(r"/d(\d+)_e(\d+)_(\d+)\.jpg$", r["Path"]).groups())
+        if (d, e) not in tables:
+            tables[(d, e)] = logs[d].table(e).set_index("frame")
+        truth = tables[(d, e)].loc[f]
+        assert truth["maneuver"] == r["Category"]
+        assert (tmp_path / "ds" / r["Path"]).exists()
+    # Train and test never share an episode.
+    ep = lambda r: re.search(r"/(d\d+_e\d+)_", r["Path"]).group(1)  # noqa: E731
+    assert not {ep(r) for r in train} & {ep(r) for r in test}
+    assert card["counts"]["train"]["town01"] == {m.value: 50 for m in MANEUVERS}
+    assert (tmp_path / "ds" / "examples.png").exists()
+
+
+def test_build_is_byte_reproducible(drives, tmp_path):
+    cfg = BuildConfig(protocol="neutral", size="500", seed=3)
+    for name in ("a", "b"):
+        build_dataset([drives["town01"], drives["town02"]], tmp_path / name, cfg)
+    for f in ("vqa/train_questions.json", "vqa/test_annotations.json", "answers.json",
+              "vocab.json", "card.json", "train.csv", "test_paraphrase.csv"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_sized_split_is_balanced_and_questions_follow_the_protocol(drives, tmp_path):
+    build_dataset([drives["town01"], drives["town02"]], tmp_path / "n",
+                  BuildConfig(protocol="neutral", size="500", seed=1))
+    train = rows(tmp_path / "n" / "train.csv")
+    counts = pd.Series([r["Category"] for r in train]).value_counts() // 3
+    assert set(counts) == {80}  # 100 per category, 80% train, 3 questions a frame
+    assert not any(re.search(r"\b(left|right|straight)\b", r["Question"].lower())
+                   for r in train)
+    para = rows(tmp_path / "n" / "test_paraphrase.csv")
+    test = rows(tmp_path / "n" / "test.csv")
+    assert [r["Path"] for r in para] == [r["Path"] for r in test]
+    assert not {r["Question"] for r in para} & {r["Question"] for r in train}
+    build_dataset([drives["town01"], drives["town02"]], tmp_path / "p",
+                  BuildConfig(protocol="premise", size="paper"))
+    prem = rows(tmp_path / "p" / "test.csv")
+    assert len(prem) == 5 * 100 and sum(r["PremiseTrue"] == "0" for r in prem) == 400
+    info = json.loads((tmp_path / "p" / "meta" / "info.json").read_text())
+    assert info["format"] == "whydrive.dataset" and info["protocol"] == "premise"

@@ -170,7 +170,9 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
           height: int = typer.Option(480, "--height"),
           appearance: str = typer.Option("random", "--appearance",
                                          help="random (per episode) or a preset name"),
-          video: bool = typer.Option(True, "--video/--no-video", help="write MP4s")) -> None:
+          video: bool = typer.Option(True, "--video/--no-video", help="write MP4s"),
+          fps: int = typer.Option(30, "--fps", help="camera frames per second (30, 15, 10)"),
+          route_max_m: float = typer.Option(2000.0, "--route-max-m")) -> None:
     """Record drives: camera video and frames at 30 frames/s, and every step's truth.
     Rerunning the same command resumes an interrupted drive."""
     from whydrive.drivelog.record import DriveConfig, record_drives
@@ -179,7 +181,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         model = "models/agent-town01"
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
-                      appearance=appearance, video=video)
+                      appearance=appearance, video=video, fps=fps, route_max_m=route_max_m)
     try:
         result = record_drives(cfg, out, workers=workers)
     except ValueError as e:

@@ -1,88 +1,195 @@
-"""`make demo`: the end-to-end job on the embedded default.
+"""`make demo`: the whole pipeline, end to end, on the embedded default.
 
-Plans an A* route in town01, drives it (with the committed DDPG agent when it is there,
-else the expert), and writes the bird's-eye picture of the route and the driven path.
+1. plan an A* route in town01, drive it with the committed DDPG agent, draw it;
+2. record the agent's drives in town01 (training town) and town02 (test town);
+3. build the paper-protocol and neutral-protocol datasets (the paper's split sizes);
+4. train the paper's VQA model on the paper protocol and the strong model on the neutral
+   protocol, each with its question-only and image-only baselines;
+5. print Table III and the neutral-protocol table, with the paths of the reports.
+
+Every step writes into `out/` and is skipped when its result is already there, so an
+interrupted demo continues where it stopped.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.table import Table
 
 from whydrive.world.route import Route
 from whydrive.world.town import Town
 
-AGENT_DIR = Path(__file__).resolve().parents[2] / "models" / "agent-town01"
+REPO = Path(__file__).resolve().parents[2]
+AGENT_DIR = REPO / "models" / "agent-town01"
+
+# Sized to finish in about ten minutes on two cores: the camera runs at 10 frames/s
+# (the physics at 30 Hz), enough routes for the paper's 5 segments per category.
+DEMO_DRIVES = {"town01": {"routes": 24, "seed": 101}, "town02": {"routes": 12, "seed": 202}}
+DEMO_FPS = 10
+DEMO_ROUTE_MAX_M = 900.0
 
 
-def _drive(town: Town, route: Route, driver: str):
+def _drive_once(town: Town, route: Route, driver: str):
     from whydrive.env.town_env import TownDriveEnv
 
     if driver == "agent":
         from whydrive.agent.policy import load_agent_policy
 
-        make_policy, env_config = load_agent_policy(AGENT_DIR), None
+        make_policy = load_agent_policy(AGENT_DIR)
     else:
         from whydrive.agent.expert import ExpertDriver
-
-        env_config = None
 
         def make_policy(cfg):
             d = ExpertDriver(cfg)
             return d.act, d.reset
 
-    env = TownDriveEnv(town, env_config)
+    env = TownDriveEnv(town)
     policy, reset = make_policy(env.config)
     obs, info = env.reset(seed=0, options={"route": route, "speed": 4.0})
     reset()
     path = [(info["x"], info["y"])]
-    maneuvers = {}
     while True:
         obs, _, terminated, truncated, info = env.step(policy(obs))
         path.append((info["x"], info["y"]))
-        maneuvers[info["maneuver"]] = maneuvers.get(info["maneuver"], 0) + 1
         if terminated or truncated:
             break
-    return info, np.array(path), maneuvers, env.episode_reward
+    return info, np.array(path), env.episode_reward
 
 
-def run_demo(out: Path, seed: int = 0) -> int:
-    console = Console()
-    out.mkdir(parents=True, exist_ok=True)
+def step_route(console: Console, out: Path, seed: int, driver: str) -> dict:
+    import matplotlib.pyplot as plt
+
+    from whydrive.sensors.birdseye import draw_town
+
     town = Town.named("town01")
     st = town.stats()
     console.print(f"[bold]town01[/]: {st['junctions']} T-junctions, {st['curves']} curves, "
                   f"{st['road_length_m'] / 1000:.2f} km of road, "
                   f"{sum(st['props'].values())} props")
     route = Route.random(town, np.random.default_rng(seed), min_m=600.0, max_m=1500.0)
-    console.print(f"A* route: {route.length:.0f} m over {len(route.lanes)} lanes")
-    driver = "agent" if (AGENT_DIR / "agent.zip").exists() else "expert"
-    console.print(f"driving it with the {driver}" + (
-        "" if driver == "agent" else " (no committed agent at models/agent-town01)"))
-    info, path, maneuvers, reward = _drive(town, route, driver)
-
-    import matplotlib.pyplot as plt
-
-    from whydrive.sensors.birdseye import draw_town
-
+    info, path, reward = _drive_once(town, route, driver)
     fig, ax = plt.subplots(figsize=(10, 8))
     draw_town(ax, town, route)
     ax.plot(path[:, 0], path[:, 1], color="black", lw=0.8, ls="--", zorder=7,
             label=f"driven by the {driver}")
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title(f"town01: route of {route.length:.0f} m, outcome {info['outcome']}")
+    ax.set_title(f"town01: A* route of {route.length:.0f} m, outcome {info['outcome']}")
     picture = out / "route.png"
     fig.savefig(picture, dpi=130, bbox_inches="tight")
     plt.close(fig)
     outcome = {"town": "town01", "driver": driver, "route_m": round(route.length, 1),
-               "outcome": info["outcome"], "driven_m": round(info["progress_m"], 1),
-               "time_s": round(info["t_s"], 1),
+               "outcome": info["outcome"], "time_s": round(info["t_s"], 1),
                "mean_speed_mps": round(info["progress_m"] / max(info["t_s"], 1e-6), 2),
-               "episode_reward": round(reward, 1),
-               "steps_per_maneuver": maneuvers, "birds_eye": str(picture)}
+               "episode_reward": round(reward, 1), "birds_eye": str(picture)}
     (out / "outcome.json").write_text(json.dumps(outcome, indent=2))
-    console.print_json(json.dumps(outcome))
-    return 0 if info["outcome"] == "goal" else 1
+    console.print(f"A* route of {route.length:.0f} m driven by the {driver}: "
+                  f"[bold]{info['outcome']}[/] in {info['t_s']:.0f} s "
+                  f"({outcome['mean_speed_mps']} m/s); bird's-eye view in {picture}")
+    return outcome
+
+
+def step_drives(console: Console, out: Path, driver: str) -> dict[str, Path]:
+    from whydrive.drivelog.record import DriveConfig, record_drives
+
+    paths = {}
+    for town, spec in DEMO_DRIVES.items():
+        cfg = DriveConfig(town=town, driver=driver,
+                          model=str(AGENT_DIR) if driver == "agent" else None,
+                          routes=spec["routes"], seed=spec["seed"], fps=DEMO_FPS, video=False,
+                          route_max_m=DEMO_ROUTE_MAX_M)
+        res = record_drives(cfg, out / f"drive-{town}", workers=2)
+        console.print(f"drives in {town}: {res['episodes']} episodes, {res['frames']} frames "
+                      f"at 640x480, success {res['success_rate']:.0%} "
+                      f"({res['wall_s']:.0f} s)")
+        paths[town] = out / f"drive-{town}"
+    return paths
+
+
+def step_datasets(console: Console, out: Path, drives: dict[str, Path]) -> dict[str, Path]:
+    from whydrive.dataset.build import BuildConfig, build_dataset
+
+    paths = {}
+    for protocol in ("paper", "neutral"):
+        path = out / f"dataset-{protocol}"
+        if not (path / "card.json").exists():
+            build_dataset([drives["town01"], drives["town02"]], path,
+                          BuildConfig(protocol=protocol, size="paper"))
+        card = json.loads((path / "card.json").read_text())
+        console.print(f"dataset ({protocol} protocol): {card['frames']} frames, "
+                      f"{card['questions']} questions, card in {path / 'card.md'}")
+        paths[protocol] = path
+    return paths
+
+
+def step_vqa(console: Console, out: Path, datasets: dict[str, Path]) -> dict[str, dict]:
+    from whydrive.vqa.evaluate import evaluate_vqa
+    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+
+    results = {}
+    for name, kind, protocol in (("paper", "paper", "paper"),
+                                 ("strong", "strong", "neutral")):
+        model_dir = out / f"vqa-{name}-{protocol}"
+        if not (model_dir / "model.pt").exists():
+            train_vqa(datasets[protocol], model_dir, config_for(kind), TrainConfig())
+        report = out / f"report-{name}-{protocol}"
+        metrics = report / "metrics.json"
+        if metrics.exists():
+            res = json.loads(metrics.read_text())
+        else:
+            res = evaluate_vqa(model_dir, datasets[protocol], "test", report)
+        res["report"] = str(report / "report.md")
+        results[f"{name}/{protocol}"] = res
+    return results
+
+
+def _print_tables(console: Console, results: dict[str, dict]) -> None:
+    from whydrive.vqa.evaluate import CATEGORY_LABELS
+
+    for key, title in (("paper/paper", "Table III (paper protocol, paper model)"),
+                       ("strong/neutral", "Neutral protocol (strong model)")):
+        res = results[key]
+        t = Table(title=title)
+        t.add_column("Action category")
+        t.add_column("Correct / total", justify="right")
+        for c, label in CATEGORY_LABELS.items():
+            cc = res["per_category_counts"][c]
+            t.add_row(label, f"{cc['correct']}/{cc['total']}")
+        t.add_row("[bold]Total[/]", f"[bold]{res['correct']}/{res['n']}[/]")
+        console.print(t)
+        b = res.get("baselines", {})
+        console.print(f"accuracy {res['accuracy']:.3f} (95% CI {res['ci95'][0]:.3f}-"
+                      f"{res['ci95'][1]:.3f}), ECE {res['ece']:.3f}; baselines: question-only "
+                      f"{b.get('question_only', float('nan')):.3f}, image-only "
+                      f"{b.get('image_only', float('nan')):.3f}, majority "
+                      f"{b.get('majority', float('nan')):.3f}")
+        console.print(f"report: {res['report']}\n")
+
+
+def run_demo(out: Path, seed: int = 0) -> int:
+    import torch
+
+    torch.set_flush_denormal(True)
+    console = Console()
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    driver = "agent" if (AGENT_DIR / "agent.json").exists() else "expert"
+    if driver == "expert":
+        console.print("[yellow]no committed agent at models/agent-town01: driving with the "
+                      "expert[/]")
+    console.rule("1. route")
+    outcome = step_route(console, out, seed, driver)
+    console.rule("2. drives")
+    drives = step_drives(console, out, driver)
+    console.rule("3. datasets")
+    datasets = step_datasets(console, out, drives)
+    console.rule("4. VQA: train and evaluate (with baselines)")
+    results = step_vqa(console, out, datasets)
+    console.rule("5. results")
+    _print_tables(console, results)
+    console.print(f"demo done in {time.perf_counter() - t0:.0f} s; everything is in {out}")
+    return 0 if outcome["outcome"] == "goal" else 1

@@ -40,6 +40,9 @@ class BuildConfig:
     """"paper" or a total number of frames."""
     seed: int = 0
     safety_margin_s: float = 2.0
+    boundary_margin_s: float = 0.3
+    """Frames this close to a segment's first or last frame are not sampled: there the
+    maneuver changes under a nearly identical view."""
     train_town: str = "town01"
     test_towns: tuple[str, ...] = ("town02",)
     """Towns whose frames only ever go to the test split."""
@@ -66,8 +69,9 @@ def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
     return pd.concat(parts, ignore_index=True), sources
 
 
-def segments(frames: pd.DataFrame, margin_s: float) -> pd.DataFrame:
-    """Label every frame with its segment id and whether that segment is safe."""
+def segments(frames: pd.DataFrame, margin_s: float, boundary_s: float = 0.0) -> pd.DataFrame:
+    """Label every frame with its segment id, whether that segment is safe, and whether the
+    frame lies inside it (at least `boundary_s` from its ends)."""
     df = frames.sort_values(["drive", "episode", "frame"]).reset_index(drop=True)
     new = ((df["maneuver"] != df["maneuver"].shift()) | (df["episode"] != df["episode"].shift())
            | (df["drive"] != df["drive"].shift()))
@@ -77,7 +81,10 @@ def segments(frames: pd.DataFrame, margin_s: float) -> pd.DataFrame:
     seg = df.groupby("segment_index")
     seg_last_t = seg["t_s"].transform("max")
     near_bad = bad_end & (seg_last_t > end_t - margin_s)
+    seg_first_t = seg["t_s"].transform("min")
     df["safe"] = ~near_bad
+    df["inside"] = ((df["t_s"] - seg_first_t >= boundary_s - 1e-9)
+                    & (seg_last_t - df["t_s"] >= boundary_s - 1e-9))
     df["segment"] = [f"{t}-d{d}-e{e}-s{s}" for t, d, e, s in
                      zip(df["town"], df["drive"], df["episode"], df["segment_index"],
                          strict=True)]
@@ -141,7 +148,7 @@ def select_frames(df: pd.DataFrame, cfg: BuildConfig) -> pd.DataFrame:
     rng = np.random.default_rng(cfg.seed)
     df = df.copy()
     df["pool"] = _split_episodes(df, cfg, rng)
-    safe = df[df["safe"]]
+    safe = df[df["safe"] & df["inside"]]
     picked = []
     if cfg.size == "paper":
         for m in MANEUVERS:
@@ -201,7 +208,7 @@ def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -
     if cfg.protocol not in PROTOCOLS:
         raise ValueError(f"protocol is {cfg.protocol!r}, expected one of {', '.join(PROTOCOLS)}")
     frames, sources = load_frames(drives)
-    chosen = select_frames(segments(frames, cfg.safety_margin_s), cfg)
+    chosen = select_frames(segments(frames, cfg.safety_margin_s, cfg.boundary_margin_s), cfg)
     samples = []
     splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
                                                     if cfg.paraphrase else [])

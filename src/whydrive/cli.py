@@ -344,6 +344,21 @@ def bench_render(as_json: bool = typer.Option(True, "--json/--no-json"),
     typer.echo(json.dumps(benchmark_fps(runs=runs)))
 
 
+@bench_app.command("vqa")
+def bench_vqa(model: list[Path] = typer.Option(None, "--model",
+                                              help="checkpoint dir(s); default: the demo's"),
+              as_json: bool = typer.Option(True, "--json/--no-json"),
+              runs: int = typer.Option(60, "--runs")) -> None:
+    """VQA latency, one frame + one question, batch 1, preprocessing included."""
+    from whydrive.bench.vqa import vqa_latency
+
+    for m in model or [Path("out/demo/vqa-paper-paper"), Path("out/demo/vqa-strong-neutral")]:
+        try:
+            typer.echo(json.dumps(vqa_latency(m, runs=runs)))
+        except ValueError as e:
+            _fail(str(e))
+
+
 # ---- the demo -----------------------------------------------------------------------------
 
 

@@ -2,8 +2,10 @@
 
 - `paper`: Table I of the paper, one question and one answer per category (PAPER.md s.2).
   Each question names the action, so its answer can be read off the question (s.6).
-- `neutral`: questions that do not name the action; the answers name it and its cause, so
-  they must come from the image.
+- `neutral`: questions that do not name the action ("What is the car doing?", "Why is the
+  car doing this?", "What is the road ahead like?"); every one is answered with the action
+  and its cause ("The car is turning left because the road is bending to the left."), one
+  answer per category, so the answer must come from the image.
 - `premise`: the true why-question (answered with its cause) and why-questions naming each
   wrong action (answered with a correction).
 
@@ -115,9 +117,11 @@ def questions_for(protocol: str, m: Maneuver, key: int, paraphrase: bool = False
         q = PAPER_PARAPHRASE[m] if paraphrase else PAPER_TABLE_I[m][0]
         return [QA(q, PAPER_TABLE_I[m][1], "Causal")]
     if protocol == "neutral":
-        return [QA(_pick(NEUTRAL["what"][side], key), what_answer(m), "Descriptive"),
+        # One answer per category, whatever the question: the question's wording then
+        # tells nothing about the answer, and a question-only model is left at chance.
+        return [QA(_pick(NEUTRAL["what"][side], key), why_answer(m), "Descriptive"),
                 QA(_pick(NEUTRAL["why"][side], key), why_answer(m), "Causal"),
-                QA(_pick(NEUTRAL["road"][side], key), ROAD_AHEAD[m], "Descriptive")]
+                QA(_pick(NEUTRAL["road"][side], key), why_answer(m), "Descriptive")]
     if protocol == "premise":
         out = [QA(_pick(WHY_ACTION[side], key).format(a=ACTION[m]), PAPER_TABLE_I[m][1],
                   "Causal")]

@@ -2,7 +2,7 @@
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.whydrive-setup
-DEBS   := libegl1 libegl-mesa0 libgl1-mesa-dri
+DEBS   := libegl1 libegl-mesa0 libgl1-mesa-dri chromium chromium-driver
 
 .PHONY: setup demo test lint clean
 

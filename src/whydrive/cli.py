@@ -18,6 +18,7 @@ driver_app = typer.Typer(no_args_is_help=True, help="Drivers: evaluate the exper
 agent_app = typer.Typer(no_args_is_help=True, help="The DDPG agent: train.")
 bench_app = typer.Typer(no_args_is_help=True, help="Measured figures, printed as JSON.")
 vqa_app = typer.Typer(no_args_is_help=True, help="VQA: train, evaluate, ask.")
+log_app = typer.Typer(no_args_is_help=True, help="The forensic log: show, verify, export.")
 dataset_app = typer.Typer(no_args_is_help=True, help="Datasets: build from drives, import VQA-AD.")
 app.add_typer(town_app, name="town")
 app.add_typer(driver_app, name="driver")
@@ -25,6 +26,7 @@ app.add_typer(agent_app, name="agent")
 app.add_typer(bench_app, name="bench")
 app.add_typer(dataset_app, name="dataset")
 app.add_typer(vqa_app, name="vqa")
+app.add_typer(log_app, name="log")
 
 TOWN_HELP = "town01, town02, a town .json file, or generated:SEED[:COLSxROWS]"
 
@@ -288,6 +290,28 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
     typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
 
 
+@vqa_app.command("faithfulness")
+def vqa_faithfulness(model: list[Path] = typer.Option(..., "--model",
+                                                     help="checkpoint dir(s), side by side"),
+                     drives: list[Path] = typer.Option(..., "--drives"),
+                     out: Path = typer.Option(..., "--out"),
+                     every: int = typer.Option(10, "--every", help="explain every k-th frame"),
+                     as_json: bool = typer.Option(False, "--json")) -> None:
+    """Answers against what the agent did: agreement, mirror swaps, controls, flips."""
+    _torch_setup()
+    from whydrive.vqa.faithfulness import faithfulness, write_faithfulness_report
+
+    results = {}
+    for m in model:
+        res, df = faithfulness(m, drives, every=every, progress=not as_json)
+        results[f"{res['model']}:{m.name}"] = (res, df)
+    report = write_faithfulness_report(out, results)
+    summary = {k: v[0] for k, v in results.items()}
+    typer.echo(json.dumps(next(iter(summary.values())) if len(summary) == 1 else summary))
+    if not as_json:
+        typer.echo(f"report: {report}")
+
+
 @vqa_app.command("ask")
 def vqa_ask(model: Path = typer.Option(..., "--model"),
             image: Path = typer.Option(None, "--image"),
@@ -321,6 +345,77 @@ def vqa_ask(model: Path = typer.Option(..., "--model"),
     else:
         for a in top:
             typer.echo(f"{a.p:6.3f}  {a.answer}")
+
+
+# ---- the dashboard and the forensic log ---------------------------------------------------
+
+
+@app.command("serve")
+def serve_cmd(agent: str = typer.Option("models/agent-town01", "--agent",
+                                        help="agent checkpoint dir, or 'expert'"),
+              model: Path = typer.Option(..., "--model", help="VQA checkpoint dir"),
+              town: str = typer.Option("town02", "--town", help=TOWN_HELP),
+              host: str = typer.Option("127.0.0.1", "--host"),
+              port: int = typer.Option(8000, "--port"),
+              db: Path = typer.Option(Path("forensic.db"), "--db"),
+              drive: Path = typer.Option(None, "--drive", help="a recorded drive to replay")
+              ) -> None:
+    """The passenger dashboard: live view, questions and answers, forensic log."""
+    _torch_setup()
+    from whydrive.serve.app import serve
+
+    serve(agent, model, town, host=host, port=port, db=db, drive=drive)
+
+
+def _time(v: str | None) -> float | None:
+    if v is None:
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        from datetime import datetime
+
+        return datetime.fromisoformat(v).timestamp()
+
+
+@log_app.command("show")
+def log_show(db: Path = typer.Option(..., "--db"),
+             t_from: str = typer.Option(None, "--from", help="unix seconds or ISO time"),
+             t_to: str = typer.Option(None, "--to")) -> None:
+    """Records between two times, one JSON object a line."""
+    from whydrive.serve.forensic import show
+
+    try:
+        for rec in show(db, _time(t_from), _time(t_to)):
+            typer.echo(json.dumps(rec))
+    except ValueError as e:
+        _fail(str(e))
+
+
+@log_app.command("verify")
+def log_verify(db: Path = typer.Option(..., "--db"),
+               head: str = typer.Option(None, "--head", help="expected newest hash")) -> None:
+    """Check the hash chain; exit 1 naming the first bad record."""
+    from whydrive.serve.forensic import verify
+
+    ok, message = verify(db, expect_head=head)
+    typer.echo(message)
+    if not ok:
+        raise typer.Exit(1)
+
+
+@log_app.command("export")
+def log_export(db: Path = typer.Option(..., "--db"),
+               fmt: str = typer.Option("jsonl", "--format", help="csv or jsonl"),
+               out: Path = typer.Option(..., "--out")) -> None:
+    """Export every record."""
+    from whydrive.serve.forensic import export
+
+    try:
+        n = export(db, fmt, out)
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {n} records to {out}")
 
 
 # ---- benchmarks ---------------------------------------------------------------------------

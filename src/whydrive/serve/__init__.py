@@ -1,0 +1,1 @@
+"""The passenger dashboard and the tamper-evident forensic log (PAPER.md s.5)."""

@@ -1,0 +1,375 @@
+"""The passenger dashboard: FastAPI on uvicorn, one page, a JSON API and the forensic log.
+
+PAPER.md s.5: a passenger asks the car about its action and gets an answer, and every
+action-question-answer triplet is kept for accident investigation. The heavy work runs in
+threads (engine.py) so the event loop only moves bytes and awaits futures.
+
+Unknown words: the answer is given anyway and the words are reported in `unknown_words`
+(and logged), because a passenger's question deserves an answer and the strong model's
+sentence encoder handles any word; the paper model maps them to <unk>, which the field makes
+visible.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import torch
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from fastapi.staticfiles import StaticFiles
+from PIL import Image
+from pydantic import BaseModel, Field, field_validator
+
+from whydrive.serve.engine import SUGGESTED_QUESTIONS, Answerer, LiveDrive, Snapshot, jpeg
+from whydrive.serve.forensic import ForensicLog
+
+STATIC = Path(__file__).parent / "static"
+MAX_BODY_BYTES = 16 * 1024
+MAX_QUESTION_CHARS = 300
+
+
+class AskRequest(BaseModel):
+    question: str = Field(..., max_length=MAX_QUESTION_CHARS,
+                          description="Free text, e.g. 'Why is the car doing this?'")
+
+    @field_validator("question")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        v = " ".join(v.split())
+        if not v:
+            raise ValueError("question is empty")
+        return v
+
+
+class TopAnswer(BaseModel):
+    answer: str
+    p: float
+
+
+class AskResponse(BaseModel):
+    answer: str
+    top5: list[TopAnswer]
+    action: str = Field(description="the maneuver the car was performing when asked")
+    agree: bool = Field(description="the top answer names the maneuver the car performs")
+    answer_action: str | None
+    unknown_words: list[str]
+    seq: int = Field(description="the forensic record of this answer")
+    frame: dict[str, Any]
+
+
+class BodyLimit:
+    """Refuses request bodies over `limit` bytes with 413 before they are read whole, whether
+    or not Content-Length is given (so a 10 MB upload cannot tie up memory)."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for k, v in scope.get("headers", []):
+            if k == b"content-length" and v.isdigit() and int(v) > self.limit:
+                return await _too_large(send, self.limit)
+        seen = 0
+
+        async def limited() -> dict:
+            nonlocal seen
+            msg = await receive()
+            seen += len(msg.get("body", b""))
+            if seen > self.limit:
+                raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await _too_large(send, self.limit)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _too_large(send: Any, limit: int) -> None:
+    body = json.dumps({"detail": f"request body over {limit} bytes"}).encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _make_driver(agent_dir: str | Path):
+    """`make(env_config) -> (policy, reset)`: the trained agent, or 'expert' for the scripted
+    pure-pursuit driver (useful when no agent is trained)."""
+    if str(agent_dir) == "expert":
+        from whydrive.agent.expert import ExpertDriver
+
+        def make(env_config):
+            d = ExpertDriver(env_config)
+            return d.act, d.reset
+
+        return make
+    from whydrive.agent.policy import load_agent_policy
+
+    return load_agent_policy(agent_dir)
+
+
+class Replay:
+    """A recorded drive (DriveLog) served frame by frame for the timeline."""
+
+    def __init__(self, drive_dir: str | Path) -> None:
+        from whydrive.drivelog import DriveLog
+
+        self.log = DriveLog(drive_dir)
+        self._tables: dict[int, Any] = {}
+
+    def table(self, episode: int):
+        if episode not in self._tables:
+            self._tables[episode] = self.log.table(episode)
+        return self._tables[episode]
+
+    def snapshot(self, episode: int, index: int) -> Snapshot:
+        t = self.table(episode)
+        if not 0 <= index < len(t):
+            raise IndexError(index)
+        row = t.iloc[index].to_dict()
+        path = self.log.image_path(row["image"])
+        data = path.read_bytes()
+        import numpy as np
+
+        frame = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        return Snapshot(index, frame, data, row, source="replay", episode=episode)
+
+
+def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path: str | Path,
+               drive_dir: str | Path | None = None, *, width: int = 640, height: int = 480,
+               encode_interval_s: float = 1.0, appearance: str = "noon",
+               seed: int = 0, torch_threads: int | None = 1) -> FastAPI:
+    """The dashboard app. Threads start with the app's lifespan (uvicorn or `with
+    TestClient(app)`) and stop with it. `torch_threads`: torch's intra-op threads while the
+    app runs; 1 by default because the encoder, the answer head and the renderer already
+    run in parallel threads, and on 2 shared cores a 2-thread head took 4x longer (41 ms vs
+    10 ms for one question) from oversubscription."""
+    from whydrive.vqa.explainer import Explainer
+
+    explainer = Explainer(model_dir)
+    make_driver = _make_driver(agent_dir)
+    replay = Replay(drive_dir) if drive_dir is not None else None
+    db_path = Path(db_path)
+    frames_dir = db_path.with_name(db_path.name + ".frames")
+    state: dict[str, Any] = {}
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        threads_before = torch.get_num_threads()
+        if torch_threads is not None:
+            torch.set_num_threads(torch_threads)
+        log = ForensicLog(db_path)
+        ans = Answerer(explainer, log, frames_dir, encode_interval_s)
+        live = LiveDrive(town, make_driver, ans.offer, ans.explain_now, width, height,
+                         appearance=appearance, seed=seed,
+                         prev_offset=explainer.config.prev_offset)
+        state.update(log=log, ans=ans, live=live)
+        ans.start()
+        live.start()
+        try:
+            yield
+        finally:
+            live.stopped.set()
+            live.join(timeout=10)
+            ans.stop()
+            log.close()
+            torch.set_num_threads(threads_before)
+
+    app = FastAPI(title="whydrive dashboard", lifespan=lifespan,
+                  description="Ask the car why; every answer goes to a hash-chained log.")
+    app.add_middleware(BodyLimit, limit=MAX_BODY_BYTES)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # Non-UTF-8 bytes and broken JSON land here too; say what was wrong, briefly.
+        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", "")}
+                  for e in exc.errors()]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    def live() -> LiveDrive:
+        return state["live"]
+
+    @app.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    @app.get("/api/state")
+    async def api_state() -> dict[str, Any]:
+        """The car now: frame id, action, speed, steering, paused, frames rendered."""
+        lv = live()
+        snap = lv.latest
+        out: dict[str, Any] = {"paused": lv.paused.is_set(), "frames": lv.frames_rendered,
+                               "error": lv.error, "suggested": list(SUGGESTED_QUESTIONS),
+                               "checkpoint": explainer.checkpoint_hash,
+                               "replay": replay is not None,
+                               "answerer": dict(state["ans"].stats)}
+        if snap is not None:
+            out.update(frame_id=snap.frame_id, **snap.state())
+        return out
+
+    @app.get("/api/frame.jpg", responses={200: {"content": {"image/jpeg": {}}}})
+    async def frame(after: int = -1) -> Response:
+        """The newest frame; with `after`, waits (up to 1 s) for a frame newer than that id,
+        so a page polling in a loop gets every frame once without spinning."""
+        lv = live()
+        deadline = time.monotonic() + 1.0
+        while (lv.latest is None or lv.latest.frame_id <= after) and \
+                time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        snap = lv.latest
+        if snap is None:
+            raise HTTPException(503, "no frame yet")
+        return Response(snap.jpeg, media_type="image/jpeg",
+                        headers={"X-Frame-Id": str(snap.frame_id), "Cache-Control": "no-store"})
+
+    @app.get("/api/stream.mjpg")
+    async def stream() -> StreamingResponse:
+        """The live view as multipart MJPEG (for an <img> tag or a video tool)."""
+        lv = live()
+
+        async def gen():
+            last = -1
+            while not lv.stopped.is_set():
+                snap = lv.latest
+                if snap is None or snap.frame_id == last:
+                    await asyncio.sleep(0.01)
+                    continue
+                last = snap.frame_id
+                yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                       + str(len(snap.jpeg)).encode() + b"\r\n\r\n" + snap.jpeg + b"\r\n")
+
+        return StreamingResponse(gen(), media_type="multipart/x-mixed-replace; boundary=frame")
+
+    bev_cache: dict[str, Any] = {}
+
+    @app.get("/api/minimap.png", responses={200: {"content": {"image/png": {}}}})
+    async def minimap() -> Response:
+        """The bird's-eye map around the car, heading up, route in yellow."""
+        lv = live()
+        snap = lv.latest
+        if snap is None:
+            raise HTTPException(503, "no frame yet")
+
+        def render() -> bytes:
+            from whydrive.sensors.birdseye import BirdsEyeView
+
+            if "bev" not in bev_cache:
+                bev_cache["bev"] = BirdsEyeView(explainer_town())
+            img = bev_cache["bev"].render(snap.info["x"], snap.info["y"], snap.info["yaw"],
+                                          route=lv.route, out_px=200)
+            return jpeg(img, 85)
+
+        data = await asyncio.to_thread(render)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+    def explainer_town():
+        from whydrive.world.town import Town
+
+        if "town" not in bev_cache:
+            bev_cache["town"] = Town.named(town)
+        return bev_cache["town"]
+
+    @app.post("/api/pause")
+    async def pause() -> dict[str, bool]:
+        live().paused.set()
+        return {"paused": True}
+
+    @app.post("/api/resume")
+    async def resume() -> dict[str, bool]:
+        live().paused.clear()
+        return {"paused": False}
+
+    @app.post("/api/ask", response_model=AskResponse,
+              responses={413: {"description": "body too large"},
+                         422: {"description": "empty, too long or undecodable question"}})
+    async def ask(req: AskRequest) -> dict[str, Any]:
+        """Answer a question about what the car is doing now; the answer is logged first."""
+        lv = live()
+        rec = await asyncio.wrap_future(state["ans"].submit(req.question, "question",
+                                                            at=lv.latest))
+        return rec
+
+    @app.get("/api/log")
+    async def api_log(t_from: Annotated[float | None, Query(alias="from")] = None,
+                      t_to: Annotated[float | None, Query(alias="to")] = None,
+                      limit: Annotated[int, Query(ge=1, le=10_000)] = 200
+                      ) -> list[dict[str, Any]]:
+        """Forensic records with from <= t_s <= to (unix seconds), oldest first, newest
+        `limit` of them."""
+        return await asyncio.to_thread(state["log"].query, t_from, t_to, limit)
+
+    @app.get("/api/replay/episodes")
+    async def replay_episodes() -> list[dict[str, Any]]:
+        if replay is None:
+            raise HTTPException(404, "no recorded drive (start with drive_dir)")
+        return [{"episode": e["episode"], "frames": e.get("frames"),
+                 "outcome": e.get("outcome")} for e in replay.log.episodes]
+
+    @app.get("/api/replay/{episode}/timeline")
+    async def replay_timeline(episode: int) -> list[dict[str, Any]]:
+        """Per frame: t_s, maneuver, speed and steering, for the scrub bar."""
+        if replay is None:
+            raise HTTPException(404, "no recorded drive")
+        try:
+            t = await asyncio.to_thread(replay.table, episode)
+        except KeyError as e:
+            raise HTTPException(404, str(e)) from e
+        cols = [c for c in ("t_s", "maneuver", "speed_mps", "steering") if c in t.columns]
+        return json.loads(t[cols].to_json(orient="records"))
+
+    @app.get("/api/replay/{episode}/{index}.jpg")
+    async def replay_frame(episode: int, index: int) -> Response:
+        if replay is None:
+            raise HTTPException(404, "no recorded drive")
+        try:
+            snap = await asyncio.to_thread(replay.snapshot, episode, index)
+        except (KeyError, IndexError) as e:
+            raise HTTPException(404, f"no frame {index} in episode {episode}") from e
+        return Response(snap.jpeg, media_type="image/jpeg")
+
+    @app.post("/api/replay/{episode}/{index}/ask", response_model=AskResponse)
+    async def replay_ask(episode: int, index: int, req: AskRequest) -> dict[str, Any]:
+        """Ask about a recorded moment; the frame is encoded on demand and the triplet is
+        logged with source 'replay'."""
+        if replay is None:
+            raise HTTPException(404, "no recorded drive")
+        ans: Answerer = state["ans"]
+        try:
+            snap = await asyncio.to_thread(replay.snapshot, episode, index)
+        except (KeyError, IndexError) as e:
+            raise HTTPException(404, f"no frame {index} in episode {episode}") from e
+        prev = None
+        if index >= explainer.config.prev_offset:
+            prev = await asyncio.to_thread(replay.snapshot, episode,
+                                           index - explainer.config.prev_offset)
+        feats = await asyncio.to_thread(ans.encode, snap, prev)
+        return await asyncio.wrap_future(ans.submit(req.question, "replay", at=snap,
+                                                    features=feats))
+
+    return app
+
+
+def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.1",
+          port: int = 8000, db: str | Path = "forensic.db",
+          drive: str | Path | None = None) -> None:
+    """Run the dashboard with uvicorn until interrupted (bound to localhost by default: the
+    page has no authentication)."""
+    import uvicorn
+
+    app = create_app(agent, model, town, db, drive)
+    uvicorn.run(app, host=host, port=port, log_level="info")

@@ -1,0 +1,373 @@
+"""The dashboard's back end without the web: the live drive, the question answerer and the log.
+
+Why the pieces are shaped as they are (2 CPU cores, no GPU):
+
+- The image encoder (EfficientNet-Lite2) takes hundreds of milliseconds per frame on these
+  cores, the answer head a few. So frames are encoded by their own thread, at most once per
+  `encode_interval_s` (and at once for each automatic explanation), and questions are answered
+  against the newest encoded frame. A question's latency is then the head's, not the
+  encoder's, and the log records which frame (id, time, SHA-256 of its JPEG) the answer was
+  actually computed on, so an investigator never mistakes it for the frame of the question's
+  instant.
+- All questions go through one answer thread that takes every pending question as one batch:
+  model calls are serialized (no oversubscription of 2 cores) and batched under load, and the
+  event loop only awaits futures.
+- Each answer is committed to the forensic log before its reply is released, so every answer
+  a passenger saw is in the log.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from whydrive.dataset.protocols import maneuver_of_answer
+from whydrive.serve.forensic import ForensicLog
+from whydrive.vqa.explainer import Explainer
+
+AUTO_QUESTION = "Why is the car doing this?"
+SUGGESTED_QUESTIONS = ("Why is the car doing this?", "What is the car doing?",
+                       "What is the road ahead like?")
+MAX_BATCH = 64
+
+
+def jpeg(frame: np.ndarray, quality: int = 80) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, "JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+@dataclass
+class Snapshot:
+    """One rendered moment: the frame, its JPEG and the car's state then."""
+
+    frame_id: int
+    frame: np.ndarray
+    jpeg: bytes
+    info: dict[str, Any]
+    source: str = "live"
+    episode: int = 0
+    sha256: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.sha256:
+            self.sha256 = hashlib.sha256(self.jpeg).hexdigest()
+
+    def state(self) -> dict[str, Any]:
+        """The JSON-able part a record or the page needs."""
+        i = self.info
+        return {"source": self.source, "episode": self.episode,
+                "sim_t_s": _finite(float(i.get("t_s", 0.0))),
+                "pose": {"x": _finite(float(i["x"])), "y": _finite(float(i["y"])),
+                         "yaw": _finite(float(i["yaw"]))},
+                "speed_mps": _finite(float(i["speed_mps"])),
+                "steering": _finite(float(i["steering"])),
+                "throttle": _finite(float(i["throttle"])),
+                "action": str(i["maneuver"])}
+
+    def frame_ref(self) -> dict[str, Any]:
+        return {"id": self.frame_id, "source": self.source, "episode": self.episode,
+                "sim_t_s": _finite(float(self.info.get("t_s", 0.0))), "sha256": self.sha256,
+                "file": f"{self.sha256}.jpg"}
+
+
+@dataclass
+class Encoded:
+    """A snapshot with its image features, ready for the answer head."""
+
+    snap: Snapshot
+    pooled: torch.Tensor
+    grid: torch.Tensor
+    prev_grid: torch.Tensor | None
+
+
+@dataclass
+class _Job:
+    question: str
+    kind: str
+    at: Snapshot | None  # the car's state at question time (None: use the encoded frame's)
+    features: Encoded | None = None  # None: the newest encoded frame
+    future: Future = field(default_factory=Future)
+
+
+class Answerer:
+    """Encodes frames and answers questions on them, logging every answer."""
+
+    def __init__(self, explainer: Explainer, log: ForensicLog, frames_dir: str | Path,
+                 encode_interval_s: float = 1.0) -> None:
+        self.ex = explainer
+        self.log = log
+        self.frames_dir = Path(frames_dir)
+        self.frames_dir.mkdir(parents=True, exist_ok=True)
+        self.encode_interval_s = encode_interval_s
+        self.latest: Encoded | None = None
+        self._ready = threading.Event()
+        self._jobs: queue.Queue[_Job | None] = queue.Queue()
+        self._enc_lock = threading.Lock()
+        self._enc_wake = threading.Event()
+        self._enc_pending: tuple[Snapshot, Snapshot | None] | None = None
+        self._auto: deque[tuple[Snapshot, Snapshot | None]] = deque(maxlen=8)
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._answer_loop, name="vqa-answer",
+                                          daemon=True),
+                         threading.Thread(target=self._encode_loop, name="vqa-encode",
+                                          daemon=True)]
+        cfg = explainer.config
+        self.need_prev = cfg.kind == "strong" and cfg.use_prev_frame
+        self.stats = {"batches": 0, "answers": 0, "head_s": 0.0, "log_s": 0.0, "encodes": 0,
+                      "encode_s": 0.0}
+        """Running totals, shown by /api/state, to see where an answer's time goes."""
+
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._enc_wake.set()
+        self._jobs.put(None)
+        for t in self._threads:
+            t.join(timeout=10)
+
+    # ---- encoding ---------------------------------------------------------------------
+
+    def offer(self, snap: Snapshot, prev: Snapshot | None) -> None:
+        """The newest frame (and the one `prev_offset` frames before it); encoded when the
+        encode thread is next due."""
+        with self._enc_lock:
+            self._enc_pending = (snap, prev)
+        if self.latest is None:
+            self._enc_wake.set()
+
+    def explain_now(self, snap: Snapshot, prev: Snapshot | None) -> None:
+        """Encode this frame at once and log an automatic explanation of it."""
+        with self._enc_lock:
+            self._auto.append((snap, prev))
+        self._enc_wake.set()
+
+    def encode(self, snap: Snapshot, prev: Snapshot | None) -> Encoded:
+        frames = [snap.frame] + ([(prev or snap).frame] if self.need_prev else [])
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            pooled, grid = self.ex.encoder.encode(frames)
+        self.stats["encodes"] += 1
+        self.stats["encode_s"] += time.perf_counter() - t0
+        path = self.frames_dir / f"{snap.sha256}.jpg"
+        if not path.exists():  # the frame reference of every record resolves to a file
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(snap.jpeg)
+            tmp.replace(path)
+        return Encoded(snap, pooled[:1], grid[:1], grid[1:2] if self.need_prev else None)
+
+    def _encode_loop(self) -> None:
+        last = 0.0
+        while not self._stop.is_set():
+            self._enc_wake.wait(timeout=0.05)
+            self._enc_wake.clear()
+            with self._enc_lock:
+                auto = self._auto.popleft() if self._auto else None
+                due = time.monotonic() - last >= self.encode_interval_s or self.latest is None
+                pending = self._enc_pending if (auto is None and due) else None
+                if pending is not None:
+                    self._enc_pending = None
+            if auto is not None:
+                enc = self.encode(*auto)
+                self.latest = enc
+                self._ready.set()
+                last = time.monotonic()
+                self.submit(AUTO_QUESTION, "auto", at=enc.snap, features=enc)
+                self._enc_wake.set()  # more automatic ones may be queued
+            elif pending is not None:
+                self.latest = self.encode(*pending)
+                self._ready.set()
+                last = time.monotonic()
+
+    def wait_ready(self, timeout: float) -> bool:
+        return self._ready.wait(timeout)
+
+    # ---- answering ----------------------------------------------------------------------
+
+    def submit(self, question: str, kind: str = "question", at: Snapshot | None = None,
+               features: Encoded | None = None) -> Future:
+        """Queue a question; the future gives the logged record."""
+        job = _Job(question, kind, at, features)
+        self._jobs.put(job)
+        return job.future
+
+    @torch.no_grad()
+    def probabilities(self, feats: list[Encoded], questions: list[str]) -> np.ndarray:
+        """Explainer.probabilities from precomputed features: the same batch, the same
+        model call, the same temperature."""
+        ex = self.ex
+        batch: dict[str, torch.Tensor] = {"pooled": torch.cat([f.pooled for f in feats]),
+                                          "grid": torch.cat([f.grid for f in feats])}
+        if self.need_prev:
+            batch["prev_grid"] = torch.cat([f.prev_grid for f in feats])
+        batch["tokens"], batch["lengths"] = ex.vocab.batch(questions)
+        if ex.sentences is not None:
+            batch["qvec"] = ex.sentences(questions)
+        logits = ex.model(batch) / ex.temperature
+        return torch.softmax(logits, dim=1).numpy()
+
+    def _answer_loop(self) -> None:
+        if self.ex.sentences is not None:  # load MiniLM now, not on the first passenger's time
+            self.ex.sentences(list(SUGGESTED_QUESTIONS))
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            jobs = [job]
+            while len(jobs) < MAX_BATCH:
+                try:
+                    nxt = self._jobs.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    self._jobs.put(None)
+                    break
+                jobs.append(nxt)
+            try:
+                if self.latest is None and not self._ready.wait(60):
+                    raise RuntimeError("no frame has been encoded yet")
+                feats = [j.features or self.latest for j in jobs]
+                # Identical (frame, question) pairs get identical answers: compute each once
+                # (under load most passengers ask the suggested questions of the same frame).
+                keys = [(id(f), j.question) for f, j in zip(feats, jobs, strict=True)]
+                uniq = list(dict.fromkeys(keys))
+                first = {k: i for i, k in reversed(list(enumerate(keys)))}
+                t0 = time.perf_counter()
+                p_uniq = self.probabilities([feats[first[k]] for k in uniq],
+                                            [k[1] for k in uniq])
+                row = {k: i for i, k in enumerate(uniq)}
+                probs = [p_uniq[row[k]] for k in keys]
+                t1 = time.perf_counter()
+            except Exception as e:  # every waiting client gets the error, the loop lives on
+                for j in jobs:
+                    j.future.set_exception(e)
+                continue
+            for j, f, p in zip(jobs, feats, probs, strict=True):
+                try:
+                    j.future.set_result(self._log(j, f, p))
+                except Exception as e:
+                    j.future.set_exception(e)
+            st = self.stats
+            st["batches"] += 1
+            st["answers"] += len(jobs)
+            st["head_s"] += t1 - t0
+            st["log_s"] += time.perf_counter() - t1
+
+    def _log(self, job: _Job, feat: Encoded, p: np.ndarray) -> dict[str, Any]:
+        top = np.argsort(-p)[:5]
+        top5 = [{"answer": self.ex.answers[i], "p": round(float(p[i]), 6)} for i in top]
+        at = job.at or feat.snap
+        state = at.state()
+        named = maneuver_of_answer(top5[0]["answer"])
+        rec = {"t_s": round(time.time(), 6),
+               "time": datetime.now(UTC).isoformat(timespec="milliseconds"),
+               "kind": job.kind, **state, "question": job.question,
+               "unknown_words": self.ex.unknown_words(job.question),
+               "answer": top5[0]["answer"], "top5": top5,
+               "answer_action": named.value if named else None,
+               "agree": named is not None and named.value == state["action"],
+               "checkpoint": self.ex.checkpoint_hash, "frame": feat.snap.frame_ref()}
+        return self.log.append(rec)
+
+
+class LiveDrive(threading.Thread):
+    """Steps env + driver at 30 Hz real time and renders camera frames, in one thread (the
+    camera's GL context must be made and used in the same thread)."""
+
+    def __init__(self, town: str, make_driver: Callable, on_frame: Callable[[Snapshot,
+                 Snapshot | None], None], on_maneuver: Callable[[Snapshot, Snapshot | None],
+                                                                None],
+                 width: int = 640, height: int = 480, render_every: int = 2,
+                 appearance: str = "noon", seed: int = 0, prev_offset: int = 3) -> None:
+        super().__init__(name="live-drive", daemon=True)
+        self.town, self.make_driver = town, make_driver
+        self.on_frame, self.on_maneuver = on_frame, on_maneuver
+        self.width, self.height, self.render_every = width, height, render_every
+        self.appearance, self.seed, self.prev_offset = appearance, seed, prev_offset
+        self.paused = threading.Event()
+        self.stopped = threading.Event()
+        self.latest: Snapshot | None = None
+        self.route = None
+        self.frames_rendered = 0
+        self.error: str | None = None
+        self.cond = threading.Condition()
+        self._recent: deque[Snapshot] = deque(maxlen=prev_offset + 1)
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except Exception as e:  # shown on the page and in /api/state
+            self.error = f"{type(e).__name__}: {e}"
+            raise
+
+    def _run(self) -> None:
+        from whydrive.env.town_env import TownDriveEnv
+        from whydrive.sensors.camera import Camera
+
+        env = TownDriveEnv(self.town)
+        policy, reset = self.make_driver(env.config)
+        cam = Camera(env.town, self.width, self.height, appearance=self.appearance)
+        dt = env.config.dt_s * env.config.action_repeat
+        episode, frame_id = 0, 0
+        try:
+            while not self.stopped.is_set():
+                obs, info = env.reset(seed=self.seed * 1_000_003 + episode)
+                reset()
+                self.route = env.route
+                maneuver, step, done = None, 0, False
+                next_t = time.monotonic()
+                while not done and not self.stopped.is_set():
+                    if self.paused.is_set():
+                        time.sleep(0.05)
+                        next_t = time.monotonic()
+                        continue
+                    obs, _, term, trunc, info = env.step(policy(obs))
+                    done = term or trunc
+                    if step % self.render_every == 0 or info["maneuver"] != maneuver:
+                        frame_id += 1
+                        frame = cam.render(info["x"], info["y"], info["yaw"])
+                        snap = Snapshot(frame_id, frame, jpeg(frame), dict(info),
+                                        episode=episode)
+                        prev = self._recent[0] if self._recent else None
+                        self._recent.append(snap)
+                        with self.cond:
+                            self.latest = snap
+                            self.frames_rendered += 1
+                            self.cond.notify_all()
+                        if info["maneuver"] != maneuver:
+                            maneuver = info["maneuver"]
+                            self.on_maneuver(snap, prev)
+                        else:
+                            self.on_frame(snap, prev)
+                    step += 1
+                    next_t += dt
+                    delay = next_t - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    elif delay < -1.0:  # far behind (machine busy): drop the debt
+                        next_t = time.monotonic()
+                episode += 1
+        finally:
+            cam.close()

@@ -1,0 +1,168 @@
+"""Faithfulness: do the answers follow what the agent really did? (PAPER.md s.6)
+
+On the agent's own drives (not curated frames), every k-th frame is explained with a
+neutral why-question and the maneuver the answer names is compared with the drive log:
+- agreement, overall, per category, and at segment boundaries (first and last frames of
+  each maneuver);
+- the mirror test: the horizontally mirrored frame must swap left and right in the answer;
+- controls: blank, noise and shuffled (another frame's) images, whose accuracy should fall
+  to chance and whose confidence should drop;
+- temporal consistency: how often the answer flips inside one maneuver segment.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from whydrive.dataset.protocols import maneuver_of_answer
+from whydrive.drivelog.reader import DriveLog
+from whydrive.vqa.encoders import load_rgb
+from whydrive.vqa.explainer import Explainer
+from whydrive.world.maneuver import MANEUVERS, Maneuver
+
+WHY = "Why is the car doing this?"
+PREV_FRAMES = 3
+
+
+def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarray]:
+    top = probs.argmax(1)
+    names = []
+    for i in top:
+        m = maneuver_of_answer(ex.answers[i])
+        names.append(m.value if m else None)
+    return names, probs.max(1)
+
+
+def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 10,
+                 batch: int = 16, seed: int = 0, progress: bool = True
+                 ) -> tuple[dict, pd.DataFrame]:
+    from tqdm import tqdm
+
+    ex = Explainer(model_dir)
+    rows = []
+    for d in drives:
+        log = DriveLog(d)
+        for rec in log.episodes:
+            t = log.table(rec["episode"]).sort_values("frame").reset_index(drop=True)
+            seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
+            first = seg != seg.shift()
+            last = seg != seg.shift(-1)
+            for i in range(0, len(t), every):
+                rows.append({"drive": str(d), "episode": rec["episode"],
+                             "frame": int(t["frame"][i]),
+                             "t_s": float(t["t_s"][i]), "maneuver": t["maneuver"][i],
+                             "segment": f"{d}:{rec['episode']}:{int(seg[i])}",
+                             "boundary": bool(first[i] or last[i] or
+                                              (i >= 1 and first[i - 1]) or
+                                              (i + 1 < len(t) and last[i + 1])),
+                             "image": str(log.root / t["image"][i]),
+                             "prev": str(log.root / t["image"][max(0, i - PREV_FRAMES)])})
+    df = pd.DataFrame(rows)
+    rng = np.random.default_rng(seed)
+    shuffled = rng.permutation(len(df))
+    out = {k: [] for k in ("pred", "conf", "mirror_pred", "blank_pred", "blank_conf",
+                           "noise_pred", "noise_conf", "shuf_pred", "shuf_conf")}
+    blank = None
+    for s in tqdm(range(0, len(df), batch), desc="faithfulness", disable=not progress):
+        part = df.iloc[s:s + batch]
+        frames = [load_rgb(p) for p in part["image"]]
+        prevs = [load_rgb(p) for p in part["prev"]]
+        if blank is None:
+            blank = np.full_like(frames[0], 127)
+        q = [WHY] * len(frames)
+        for key, imgs, pimgs in (
+                ("", frames, prevs),
+                ("mirror_", [np.ascontiguousarray(f[:, ::-1]) for f in frames],
+                 [np.ascontiguousarray(f[:, ::-1]) for f in prevs]),
+                ("blank_", [blank] * len(frames), [blank] * len(frames)),
+                ("noise_", [rng.integers(0, 256, f.shape, dtype=np.uint8) for f in frames],
+                 None),
+                ("shuf_", [load_rgb(df["image"].iloc[shuffled[s + k]]) for k in range(len(part))],
+                 [load_rgb(df["prev"].iloc[shuffled[s + k]]) for k in range(len(part))])):
+            names, conf = _named(ex, ex.probabilities(imgs, q, pimgs))
+            out[key + "pred"] += names
+            if key + "conf" in out:
+                out[key + "conf"] += list(conf)
+    for k, v in out.items():
+        df[k] = v
+    df["agree"] = df["pred"] == df["maneuver"]
+    df["mirror_expected"] = [Maneuver(m).mirrored().value for m in df["pred"].fillna(
+        "go_straight")]
+    df["mirror_ok"] = df["mirror_pred"] == df["mirror_expected"]
+    flips, pairs = 0, 0
+    for _, g in df.groupby("segment"):
+        p = list(g["pred"])
+        pairs += max(0, len(p) - 1)
+        flips += sum(a != b for a, b in itertools.pairwise(p))
+    shuf_truth = df["maneuver"].to_numpy()
+    res = {
+        "frames": len(df),
+        "agreement": float(df["agree"].mean()),
+        "per_category": {m.value: float(df.loc[df["maneuver"] == m.value, "agree"].mean())
+                         for m in MANEUVERS if (df["maneuver"] == m.value).any()},
+        "boundary_agreement": float(df.loc[df["boundary"], "agree"].mean())
+        if df["boundary"].any() else None,
+        "interior_agreement": float(df.loc[~df["boundary"], "agree"].mean()),
+        "mirror_swap_rate": float(df["mirror_ok"].mean()),
+        "blank_accuracy": float((df["blank_pred"] == shuf_truth).mean()),
+        "noise_accuracy": float((df["noise_pred"] == shuf_truth).mean()),
+        "shuffled_accuracy": float((df["shuf_pred"] == shuf_truth).mean()),
+        "chance": float(df["maneuver"].value_counts(normalize=True).max()),
+        "confidence": float(np.mean(df["conf"])),
+        "blank_confidence": float(np.mean(df["blank_conf"])),
+        "noise_confidence": float(np.mean(df["noise_conf"])),
+        "shuffled_confidence": float(np.mean(df["shuf_conf"])),
+        "flip_rate": flips / pairs if pairs else 0.0,
+        "model": ex.config.kind,
+        "every": every,
+    }
+    return res, df
+
+
+def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataFrame]]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    cats = [m.value for m in MANEUVERS]
+    keys = ("frames", "agreement", "boundary_agreement", "interior_agreement",
+            "mirror_swap_rate", "blank_accuracy", "noise_accuracy", "shuffled_accuracy",
+            "chance", "confidence", "blank_confidence", "shuffled_confidence", "flip_rate")
+    names = list(results)
+    lines = ["# Faithfulness on the agent's drives", "",
+             "| measure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k in keys:
+        vals = [results[n][0].get(k) for n in names]
+        lines.append(f"| {k} | " + " | ".join("" if v is None else (f"{v:.3f}" if
+                                               isinstance(v, float) else str(v))
+                                               for v in vals) + " |")
+    for n in names:
+        res, df = results[n]
+        fig, ax = plt.subplots(figsize=(12, 2.2))
+        ep = df[(df["drive"] == df["drive"].iloc[0]) & (df["episode"] == df["episode"].iloc[0])]
+        ax.scatter(ep["t_s"], [cats.index(m) for m in ep["maneuver"]], s=12, label="logged",
+                   color="black")
+        ax.scatter(ep["t_s"], [cats.index(m) + 0.2 if m else -1 for m in ep["pred"]], s=12,
+                   label="answer", color="C3")
+        ax.set_yticks(range(len(cats)), cats, fontsize=6)
+        ax.set_xlabel("time (s)")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.set_title(f"{n}: logged maneuver and answered maneuver, one drive", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"timeline_{n}.png", dpi=110)
+        plt.close(fig)
+        lines += ["", f"## {n}", "", f"![timeline](timeline_{n}.png)", "",
+                  "Disagreements (drive, episode, frame, logged, answered):", ""]
+        bad = df[~df["agree"]]
+        lines += [f"- {r.drive} ep {r.episode} frame {r.frame}: {r.maneuver} -> {r.pred}"
+                  for r in bad.itertuples()] or ["- none"]
+        (out / f"faithfulness_{n}.json").write_text(json.dumps(res, indent=1))
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return out / "report.md"

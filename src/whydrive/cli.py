@@ -153,7 +153,16 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
 
     if town == "town02":
         _fail("town02 is the test town; nothing trains on it")
-    path = train_agent(AgentConfig(town=town, episodes=episodes, seed=seed), out, resume=resume)
+    from whydrive.agent.train import TrainingInterrupted
+
+    try:
+        path = train_agent(AgentConfig(town=town, episodes=episodes, seed=seed), out,
+                           resume=resume)
+    except TrainingInterrupted as e:
+        typer.echo(str(e), err=True)
+        raise typer.Exit(130) from None
+    except ValueError as e:
+        _fail(str(e))
     typer.echo(f"checkpoint in {path}")
 
 

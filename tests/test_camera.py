@@ -1,0 +1,196 @@
+"""The first-person camera: what it shows matches the town's geometry.
+
+Road pixels are found by colour under a fixed look: the "noon" preset with buildings and
+fences painted in strong colours, so that the only large grey surface at the asphalt's
+brightness is the asphalt (the road's albedo lit by the preset's sun and sky, within its
+texture noise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from whydrive.sensors import Appearance, Camera, benchmark_fps, render_route_frame
+from whydrive.sensors.camera import route_pose
+from whydrive.sensors.scene import build_scene, sun_light
+from whydrive.world.maneuver import Maneuver
+from whydrive.world.route import SAMPLE_M, Route
+from whydrive.world.town import Town
+
+W, H = 640, 480
+HORIZON = H // 2  # the camera looks level: the horizon is the middle row
+FAR_BAND = slice(HORIZON + 5, HORIZON + 60)  # ground from ~8 m to ~100 m ahead
+
+
+ROAD_TEST_LOOK = dataclasses.replace(
+    Appearance.preset("noon"), name="noon-coloured",
+    building_colors=((0.75, 0.30, 0.20), (0.80, 0.62, 0.20), (0.30, 0.45, 0.75),
+                     (0.55, 0.30, 0.60)),
+    roof_colors=((0.50, 0.20, 0.15),), fence_color=(0.60, 0.35, 0.10))
+
+
+@pytest.fixture(scope="module")
+def cam(town01: Town):
+    with Camera(town01, W, H, appearance=ROAD_TEST_LOOK) as c:
+        yield c
+
+
+def road_mask(img: np.ndarray, app: Appearance) -> np.ndarray:
+    """Pixels of lit asphalt: close to the expected colour, and grey."""
+    ref = np.asarray(app.road_color) * sun_light(app, np.array([[0.0, 0.0, 1.0]]))[0] * 255
+    f = img.astype(int)
+    return (np.abs(f - ref).max(axis=2) < 28) & (f.max(axis=2) - f.min(axis=2) < 14)
+
+
+def first_pose(town: Town, pick, seeds=range(40)):
+    """The first route sample (over route seeds) that `pick(route)` returns an index for."""
+    for seed in seeds:
+        route = Route.random(town, np.random.default_rng(seed))
+        i = pick(route)
+        if i is not None:
+            return route, i
+    raise AssertionError("no route has such a point")
+
+
+def into_maneuver(man: Maneuver, metres: float):
+    def pick(route: Route) -> int | None:
+        m = route.maneuver
+        k = int(metres / SAMPLE_M)
+        for i in np.flatnonzero((m == man.code) & (np.r_[-1, m[:-1]] != man.code)):
+            if i + k < len(m) and np.all(m[i:i + k + 1] == man.code):
+                return int(i + k)
+        return None
+    return pick
+
+
+def far_road_centre(img: np.ndarray, app: Appearance) -> float:
+    """Mean over the rows of the lower half's far band of the road pixels' mean column."""
+    mask = road_mask(img, app)[FAR_BAND]
+    rows = [np.flatnonzero(r).mean() for r in mask if r.sum() > 10]
+    assert len(rows) > 20, "too little road visible"
+    return float(np.mean(rows))
+
+
+def pose(route: Route, i: int) -> tuple[float, float, float]:
+    return float(route.x[i]), float(route.y[i]), float(route.heading[i])
+
+
+def test_curves_bend_the_road_to_their_side(cam: Camera, town01: Town) -> None:
+    app = cam.appearance
+    left = cam.render(*pose(*first_pose(town01, into_maneuver(Maneuver.TURN_LEFT, 6.0))))
+    right = cam.render(*pose(*first_pose(town01, into_maneuver(Maneuver.TURN_RIGHT, 6.0))))
+    straight = cam.render(*pose(*first_pose(town01, into_maneuver(Maneuver.GO_STRAIGHT, 30.0))))
+    c = W / 2
+    # In the right-hand lane the road's centre is a little left of the car even when straight.
+    assert abs(far_road_centre(straight, app) - c) < 45
+    assert far_road_centre(left, app) < c - 60
+    assert far_road_centre(right, app) > c + 40
+    # Near the car the asphalt is under the camera in every case.
+    for img in (left, right, straight):
+        assert road_mask(img, app)[H - 40:, W // 2 - 40:W // 2 + 40].mean() > 0.9
+
+
+def stem_approach(town: Town, ahead_m: float = 5.0):
+    """A point `ahead_m` before a T-junction entered along its stem (no arm straight on)."""
+    def pick(route: Route) -> int | None:
+        for i in np.flatnonzero(np.abs(route.junction_ahead_m - ahead_m) < SAMPLE_M / 2):
+            j = i + np.argmax(route.in_junction[i:])
+            junction = town.junction_by_id[route.element_at(int(j))]
+            h = route.heading[i]
+            ahead = [a for a in junction.arms
+                     if a.direction[0] * math.cos(h) + a.direction[1] * math.sin(h) > 0.9]
+            if not ahead and not route.in_junction[i]:
+                return int(i)
+        return None
+    return pick
+
+
+def test_t_junction_approach_shows_the_crossing_road(cam: Camera, town01: Town) -> None:
+    route, i = first_pose(town01, stem_approach(town01))
+    j = i + int(np.argmax(route.in_junction[i:]))
+    centre = town01.junction_by_id[route.element_at(j)].center
+    dist = math.hypot(centre[0] - route.x[i], centre[1] - route.y[i])
+    row = int(round(HORIZON + cam.mount_height_m * (W / 2) / dist))  # focal length W/2 px
+    mask = road_mask(cam.render(*pose(route, i)), cam.appearance)[row - 2:row + 3]
+    cols = np.flatnonzero(mask.any(axis=0))
+    assert mask.mean() > 0.75
+    assert cols.min() < 0.05 * W and cols.max() > 0.95 * W
+    # Mid-block, the same distance ahead shows only the road itself.
+    straight = cam.render(*pose(*first_pose(town01, into_maneuver(Maneuver.GO_STRAIGHT, 30.0))))
+    assert road_mask(straight, cam.appearance)[row - 2:row + 3].mean() < 0.45
+
+
+def test_mirrored_town_renders_the_mirrored_frame(town01: Town) -> None:
+    app = Appearance.preset("evening")
+    route, i = first_pose(town01, into_maneuver(Maneuver.TURN_RIGHT_AT_JUNCTION, 3.0))
+    x, y, yaw = pose(route, i)
+    with Camera(town01, W, H, appearance=app) as a, \
+            Camera(town01.mirrored(), W, H, appearance=app.mirrored()) as b:
+        for dx in (0.0, -25.0):  # in the junction, and before it
+            px, py = x + dx * math.cos(yaw), y + dx * math.sin(yaw)
+            f = a.render(px, py, yaw).astype(int)
+            g = b.render(-px, py, math.pi - yaw).astype(int)
+            # Measured 0.05-0.2 (rasterisation ties); unmirrored surface noise alone gives ~1.
+            assert np.abs(f[:, ::-1] - g).mean() < 0.5
+            assert np.abs(f - g).mean() > 5  # the view is not symmetric by itself
+
+
+def test_frames_are_reproducible_by_seed() -> None:
+    town = Town.named("town02")
+    route = Route.random(town, np.random.default_rng(1))
+    p = route_pose(route, 40.0)
+    with Camera(town, 320, 240, seed=3) as a, Camera(town, 320, 240, seed=3) as b, \
+            Camera(town, 320, 240, seed=4) as c:
+        fa = a.render(*p)
+        np.testing.assert_array_equal(fa, a.render(*p))
+        np.testing.assert_array_equal(fa, b.render(*p))
+        assert np.abs(fa.astype(int) - c.render(*p)).mean() > 0.5  # the seed changes the look
+    # Cameras share a cached mesh; building it again gives the same mesh.
+    one, two = (build_scene(town, Appearance.preset("noon"), 3) for _ in range(2))
+    np.testing.assert_array_equal(one.vertices, two.vertices)
+    np.testing.assert_array_equal(one.indices, two.indices)
+
+
+def test_frame_shape_and_dtype_for_a_custom_size() -> None:
+    img = render_route_frame("town02", seed=2, at_m=30.0, width=200, height=150,
+                             appearance="overcast")
+    assert img.shape == (150, 200, 3) and img.dtype == np.uint8
+    assert img.flags.writeable and img.flags.c_contiguous
+    assert img.std() > 10  # a picture, not a blank frame
+
+
+def test_route_frame_outside_the_route_is_refused() -> None:
+    with pytest.raises(ValueError, match="outside the route"):
+        render_route_frame("town02", seed=2, at_m=1e6, width=64, height=48)
+
+
+def test_appearance_presets_random_and_mirror() -> None:
+    noon = Appearance.preset("noon")
+    assert Appearance.random(5) == Appearance.random(5)
+    assert Appearance.random(5) != Appearance.random(6)
+    assert noon.mirrored().mirrored() == noon
+    sx, sy, sz = noon.sun_direction
+    mx, my, mz = noon.mirrored().sun_direction
+    assert (mx, my, mz) == pytest.approx((-sx, sy, sz))
+    with pytest.raises(ValueError, match="unknown appearance preset"):
+        Appearance.preset("midnight")
+
+
+def test_random_appearances_render_differently() -> None:
+    town = Town.named("town02")
+    p = route_pose(Route.random(town, np.random.default_rng(0)), 20.0)
+    frames = []
+    for seed in (1, 2):
+        with Camera(town, 160, 120, appearance=Appearance.random(seed)) as c:
+            frames.append(c.render(*p).astype(int))
+    assert np.abs(frames[0] - frames[1]).mean() > 5
+
+
+def test_benchmark_reports_frames_per_second() -> None:
+    out = benchmark_fps("town02", width=160, height=120, frames=20, runs=2)
+    assert out["width"] == 160 and out["height"] == 120 and len(out["runs"]) == 2
+    assert out["fps"] > 0 and out["triangles_drawn"] < out["triangles"]

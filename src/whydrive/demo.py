@@ -27,11 +27,11 @@ from whydrive.world.town import Town
 REPO = Path(__file__).resolve().parents[2]
 AGENT_DIR = REPO / "models" / "agent-town01"
 
-# Sized to finish in about ten minutes on two cores: the camera runs at 10 frames/s
-# (the physics at 30 Hz), enough routes for the paper's 5 segments per category.
-DEMO_DRIVES = {"town01": {"routes": 24, "seed": 101}, "town02": {"routes": 12, "seed": 202}}
-DEMO_FPS = 10
-DEMO_ROUTE_MAX_M = 900.0
+# Sized to finish in about ten minutes on two cores, at the paper's 30 frames/s: short
+# routes (300-700 m) give enough turns for the paper's 5 segments per category.
+DEMO_DRIVES = {"town01": {"routes": 14, "seed": 7}, "town02": {"routes": 10, "seed": 7}}
+DEMO_FPS = 30
+DEMO_ROUTE_M = (300.0, 700.0)
 
 
 def _drive_once(town: Town, route: Route, driver: str):
@@ -101,7 +101,7 @@ def step_drives(console: Console, out: Path, driver: str) -> dict[str, Path]:
         cfg = DriveConfig(town=town, driver=driver,
                           model=str(AGENT_DIR) if driver == "agent" else None,
                           routes=spec["routes"], seed=spec["seed"], fps=DEMO_FPS, video=False,
-                          route_max_m=DEMO_ROUTE_MAX_M)
+                          route_min_m=DEMO_ROUTE_M[0], route_max_m=DEMO_ROUTE_M[1])
         res = record_drives(cfg, out / f"drive-{town}", workers=2)
         console.print(f"drives in {town}: {res['episodes']} episodes, {res['frames']} frames "
                       f"at 640x480, success {res['success_rate']:.0%} "

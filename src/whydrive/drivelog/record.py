@@ -85,6 +85,7 @@ def _drive_worker(cfg: DriveConfig, out: str, episodes: list[int], queue) -> Non
                             video=cfg.video)
     camera = None
     every = max(1, round(30 / cfg.fps))
+    parent = os.getppid()
     try:
         for k in episodes:
             seed = cfg.episode_seed(k)
@@ -112,6 +113,8 @@ def _drive_worker(cfg: DriveConfig, out: str, episodes: list[int], queue) -> Non
                 if terminated or truncated:
                     break
                 if tick % 30 == 0:
+                    if os.getppid() != parent:  # the recorder died: stop, leave no orphan
+                        return
                     queue.put((k, tick // every))
             writer.save_episode({"outcome": info["outcome"], "seed": seed,
                                  "route_length_m": info["route_length_m"],
@@ -145,8 +148,8 @@ def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         shares = [todo[w::workers] for w in range(min(workers, len(todo)))]
-        procs = [ctx.Process(target=_drive_worker, args=(cfg, str(out), share, queue))
-                 for share in shares]
+        procs = [ctx.Process(target=_drive_worker, args=(cfg, str(out), share, queue),
+                             daemon=True) for share in shares]
         for p in procs:
             p.start()
         done, frames = 0, {}

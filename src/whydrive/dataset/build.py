@@ -40,7 +40,7 @@ class BuildConfig:
     """"paper" or a total number of frames."""
     seed: int = 0
     safety_margin_s: float = 2.0
-    boundary_margin_s: float = 0.3
+    boundary_margin_s: float = 0.15
     """Frames this close to a segment's first or last frame are not sampled: there the
     maneuver changes under a nearly identical view."""
     train_town: str = "town01"

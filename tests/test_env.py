@@ -141,3 +141,22 @@ def test_expert_drives_routes(name):
     result = evaluate_driver(name, make, routes=12, seed=100)
     assert result["success_rate"] == 1.0
     assert result["mean_speed_mps"] >= 6.0
+
+
+def test_rgb_array_render_and_camera_observation(town02):
+    env = TownDriveEnv(town02, EnvConfig(observe_camera=True, camera_width=96,
+                                         camera_height=72, camera_every=3),
+                       render_mode="rgb_array")
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert obs["camera"].shape == (72, 96, 3) and obs["camera"].dtype == np.uint8
+    frames = [obs["camera"]]
+    for _ in range(6):
+        obs, *_ = env.step(np.array([0.0, 0.5]))
+        frames.append(obs["camera"])
+    # A new frame every third step; the same one in between.
+    assert np.array_equal(frames[1], frames[2]) and not np.array_equal(frames[2], frames[3])
+    assert env.render().shape == (72, 96, 3)
+    env.close()
+    check_env(TownDriveEnv(town02, EnvConfig(observe_camera=True, camera_width=64,
+                                             camera_height=48)), skip_render_check=True)

@@ -63,3 +63,10 @@ class EnvConfig:
     """The episode is truncated when the route is not done at this mean speed (+20 s)."""
     departure_offset_m: float = 1.75
     """|d| beyond this (half a lane: the car's centre leaves its lane) is a road departure."""
+    observe_camera: bool = False
+    """Add the first-person frame to the observation (a Dict space), for vision agents."""
+    camera_width: int = 640
+    camera_height: int = 480
+    camera_every: int = 1
+    """Env steps per new camera frame: the camera may run slower than the physics."""
+    camera_appearance: str = "noon"

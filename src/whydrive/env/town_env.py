@@ -39,7 +39,7 @@ BRANCHES = ("straight", "left", "right")
 class TownDriveEnv(gym.Env):
     """Drive a random A* route (seeded) through a town, from the paper's state vector."""
 
-    metadata = {"render_modes": [], "render_fps": 30}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, town: str | Town = "town01", config: EnvConfig | None = None,
                  render_mode: str | None = None) -> None:
@@ -54,7 +54,15 @@ class TownDriveEnv(gym.Env):
         low = np.array([0.0, -5.0, -math.pi] + [-reach] * 2 * n, dtype=np.float32)
         high = np.array([self.config.max_speed_mps, 5.0, math.pi] + [reach] * 2 * n,
                         dtype=np.float32)
-        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        state_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = state_space
+        if self.config.observe_camera:
+            h, w = self.config.camera_height, self.config.camera_width
+            self.observation_space = gym.spaces.Dict({
+                "state": state_space,
+                "camera": gym.spaces.Box(0, 255, (h, w, 3), dtype=np.uint8)})
+        self._camera = None
+        self._frame: np.ndarray | None = None
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.road = Road(network=self.town.network, vehicles=[], road_objects=[],
                          record_history=False)
@@ -87,6 +95,7 @@ class TownDriveEnv(gym.Env):
         self._d, self._phi = 0.0, 0.0
         self.outcome = "running"
         self.episode_reward = 0.0
+        self._frame = None
         return self._observe(), self._info()
 
     def step(self, action):
@@ -144,7 +153,32 @@ class TownDriveEnv(gym.Env):
         obs[1] = self._d
         obs[2] = self._phi
         obs[3:] = self._wp
-        return obs.copy()
+        if not self.config.observe_camera:
+            return obs.copy()
+        if self._frame is None or self.steps % self.config.camera_every == 0:
+            self._frame = self._render_frame()
+        return {"state": obs.copy(), "camera": self._frame}
+
+    def _render_frame(self) -> np.ndarray:
+        if self._camera is None:
+            from whydrive.sensors.camera import Camera
+
+            cfg = self.config
+            self._camera = Camera(self.town, width=cfg.camera_width, height=cfg.camera_height,
+                                  appearance=cfg.camera_appearance)
+        x, y = self.car.position
+        return self._camera.render(float(x), float(y), float(self.car.heading))
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode="rgb_array": the first-person camera frame."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self._render_frame()
+
+    def close(self) -> None:
+        if self._camera is not None:
+            self._camera.close()
+            self._camera = None
 
     def _info(self) -> dict[str, Any]:
         """The ground truth later stages need, for the route point the car is at."""

@@ -192,4 +192,7 @@ def run_demo(out: Path, seed: int = 0) -> int:
     console.rule("5. results")
     _print_tables(console, results)
     console.print(f"demo done in {time.perf_counter() - t0:.0f} s; everything is in {out}")
+    console.print("open the passenger dashboard with:\n  .venv/bin/whydrive serve --agent "
+                  f"models/agent-town01 --model {out / 'vqa-strong-neutral'} --town town02 "
+                  f"--db {out / 'forensic.db'}")
     return 0 if outcome["outcome"] == "goal" else 1

@@ -42,6 +42,8 @@ class TrainConfig:
     """Epochs without a better validation loss before stopping."""
     val_fraction: float = 0.2
     """Share of each category's segments held out for validation (whole segments)."""
+    converged_loss: float = 2e-3
+    """Stop early once the validation loss is below this: nothing is left to learn."""
     min_steps_per_epoch: int = 20
     """Small datasets (the paper's 250 frames) repeat within an epoch to reach this."""
     seed: int = 0
@@ -216,6 +218,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         if row["val_loss"] < best["val_loss"] - 1e-5:
             best = {"val_loss": row["val_loss"], "epoch": epoch,
                     "state": {k: v.clone() for k, v in model.state_dict().items()}}
+            if val_ex and row["val_loss"] < tcfg.converged_loss:
+                break
         elif epoch - best["epoch"] >= tcfg.patience:
             break
     model.load_state_dict(best["state"])

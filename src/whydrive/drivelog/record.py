@@ -129,8 +129,11 @@ def _drive_worker(cfg: DriveConfig, out: str, episodes: list[int], queue) -> Non
 
 
 def _info(cfg: DriveConfig) -> dict:
+    # The route count is left out: episode k depends only on the seed and k, so a drive
+    # can be extended with more routes later.
+    config = {k: v for k, v in to_dict(cfg).items() if k != "routes"}
     return {"town": cfg.town, "seed": cfg.seed, "driver": cfg.driver, "model": cfg.model,
-            "fps": cfg.fps, "config": to_dict(cfg),
+            "fps": cfg.fps, "config": config,
             "env_config": to_dict(EnvConfig(route_min_m=cfg.route_min_m,
                                             route_max_m=cfg.route_max_m))}
 

@@ -41,7 +41,8 @@ def main() -> None:
     log = DriveLog(out / "drive")
     df = log.frames()
     per_cat = df["maneuver"].value_counts()
-    size = int(per_cat.min() * 0.8) * 5
+    # Inside-segment, safe, training-pool frames are about half of a category's frames.
+    size = int(per_cat.min() * 0.4) * 5
     t1 = time.perf_counter()
     build_dataset([out / "drive"], out / "dataset",
                   BuildConfig(protocol="neutral", size=str(size), test_towns=(),

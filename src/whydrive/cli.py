@@ -113,11 +113,7 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
     from whydrive.agent.evaluate import evaluate_driver
 
     if driver == "expert":
-        from whydrive.agent.expert import ExpertDriver
-
-        def make_policy(env_config):
-            d = ExpertDriver(env_config)
-            return d.act, d.reset
+        from whydrive.agent.expert import expert_policy as make_policy
 
         env_config = None
     elif driver == "agent":

@@ -42,11 +42,7 @@ def _drive_once(town: Town, route: Route, driver: str):
 
         make_policy = load_agent_policy(AGENT_DIR)
     else:
-        from whydrive.agent.expert import ExpertDriver
-
-        def make_policy(cfg):
-            d = ExpertDriver(cfg)
-            return d.act, d.reset
+        from whydrive.agent.expert import expert_policy as make_policy
 
     env = TownDriveEnv(town)
     policy, reset = make_policy(env.config)

@@ -86,3 +86,10 @@ class ExpertDriver:
         accel = cfg.kp * err + cfg.ki * self._integral
         throttle = accel / (ecfg.max_accel_mps2 if accel >= 0 else ecfg.max_brake_mps2)
         return np.array([steer, float(np.clip(throttle, -1.0, 1.0))], dtype=np.float32)
+
+
+def expert_policy(env_config: EnvConfig | None = None):
+    """`(policy, reset)` of a fresh expert: the `make_policy` shape `evaluate_driver`, the
+    recorder and the dashboard take, as `load_agent_policy(dir)` gives for the agent."""
+    d = ExpertDriver(env_config)
+    return d.act, d.reset

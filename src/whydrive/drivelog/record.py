@@ -50,13 +50,9 @@ class DriveConfig:
 
 def _make_policy(cfg: DriveConfig):
     if cfg.driver == "expert":
-        from whydrive.agent.expert import ExpertDriver
+        from whydrive.agent.expert import expert_policy
 
-        def make(env_config):
-            d = ExpertDriver(env_config)
-            return d.act, d.reset
-
-        return make
+        return expert_policy
     if cfg.driver == "agent":
         if not cfg.model:
             raise ValueError("driver 'agent' needs a model directory (--model)")

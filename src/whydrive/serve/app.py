@@ -110,13 +110,9 @@ def _make_driver(agent_dir: str | Path):
     """`make(env_config) -> (policy, reset)`: the trained agent, or 'expert' for the scripted
     pure-pursuit driver (useful when no agent is trained)."""
     if str(agent_dir) == "expert":
-        from whydrive.agent.expert import ExpertDriver
+        from whydrive.agent.expert import expert_policy
 
-        def make(env_config):
-            d = ExpertDriver(env_config)
-            return d.act, d.reset
-
-        return make
+        return expert_policy
     from whydrive.agent.policy import load_agent_policy
 
     return load_agent_policy(agent_dir)

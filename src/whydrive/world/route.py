@@ -26,12 +26,6 @@ SAMPLE_M = 0.5
 CURVATURE_HORIZON_M = 15.0
 """Horizon of the signed curvature ahead reported in the env's ground truth."""
 
-JUNCTION_BRANCH = {
-    Maneuver.GO_STRAIGHT: "straight",
-    Maneuver.TURN_LEFT_AT_JUNCTION: "left",
-    Maneuver.TURN_RIGHT_AT_JUNCTION: "right",
-}
-
 
 class UnreachableGoal(ValueError):
     """No lane path leads from the start to the goal."""

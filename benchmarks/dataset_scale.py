@@ -41,8 +41,10 @@ def main() -> None:
     log = DriveLog(out / "drive")
     df = log.frames()
     per_cat = df["maneuver"].value_counts()
-    # Inside-segment, safe, training-pool frames are about half of a category's frames.
-    size = int(per_cat.min() * 0.4) * 5
+    # The test split (a fifth of the size) comes from the fifth of episodes held out, and
+    # only frames inside safe segments qualify (about half of a junction turn's frames):
+    # a fifth of the rarest category's frames per category leaves room for both splits.
+    size = int(per_cat.min() * 0.2) * 5
     t1 = time.perf_counter()
     build_dataset([out / "drive"], out / "dataset",
                   BuildConfig(protocol="neutral", size=str(size), test_towns=(),

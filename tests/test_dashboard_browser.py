@@ -13,7 +13,6 @@ pytest.importorskip("playwright.sync_api")
 pytest.importorskip("uvicorn")
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="apt-get install chromium")
 
-from test_serve import CSV, shared_checkpoint  # noqa: E402
 
 
 def _free_port() -> int:
@@ -23,15 +22,13 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    if not CSV.exists():
-        pytest.skip("../shared/datasets/vqa-ad absent")
+def server(tmp_path_factory, checkpoint):
     import uvicorn
 
     from whydrive.serve.app import create_app
 
     root = tmp_path_factory.mktemp("browser")
-    app = create_app("expert", shared_checkpoint(tmp_path_factory), "town01", root / "f.db",
+    app = create_app("expert", checkpoint, "town01", root / "f.db",
                      width=320, height=240)
     port = _free_port()
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))

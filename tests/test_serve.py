@@ -1,52 +1,11 @@
 """The dashboard API against a real (tiny, freshly trained) checkpoint and the live drive."""
 
-import csv
 import time
-from pathlib import Path
 
 import pytest
+from conftest import needs_shared
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "vqa-ad"
-CSV = SHARED / "VQA annotations" / "Autonomous_Driving_Question_Answering_Annotation_Training.csv"
-needs_shared = pytest.mark.skipif(not CSV.exists(), reason="../shared/datasets/vqa-ad absent")
 pytest.importorskip("fastapi")
-
-
-def small_checkpoint(root: Path) -> Path:
-    """A strong checkpoint trained for 1 epoch on 40 real rows (see tests/test_vqa.py)."""
-    from whydrive.dataset.vqa_ad import import_vqa_ad
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
-
-    rows = list(csv.DictReader(CSV.open(encoding="utf-8-sig")))
-    keep = [r for r in rows if any(f"seg{s}_frame{f}." in r["Path"]
-                                   for s in (1, 2) for f in range(1, 5))]
-    sub = root / "sub.csv"
-    with sub.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
-    import_vqa_ad(sub, SHARED / "Training Data", root / "neutral", protocol="neutral",
-                  split="train")
-    train_vqa(root / "neutral", root / "m", config_for("strong"), TrainConfig(epochs=1),
-              progress=False)
-    return root / "m"
-
-
-_TRAINED: dict[str, Path] = {}
-
-
-def shared_checkpoint(tmp_path_factory) -> Path:
-    """One trained checkpoint per test session, shared with test_dashboard_browser.py."""
-    if not CSV.exists():
-        pytest.skip("../shared/datasets/vqa-ad absent")
-    if "m" not in _TRAINED:
-        _TRAINED["m"] = small_checkpoint(tmp_path_factory.mktemp("serve-ck"))
-    return _TRAINED["m"]
-
-
-@pytest.fixture(scope="session")
-def checkpoint(tmp_path_factory):
-    return shared_checkpoint(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -1,41 +1,21 @@
 """VQA on a small real subset of the authors' CARLA frames (copied at test time)."""
 
-import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import needs_shared, vqa_ad_subset
 
-from whydrive.dataset.vqa_ad import import_vqa_ad
 from whydrive.vqa.encoders import VGG19Encoder, load_rgb
 from whydrive.vqa.evaluate import expected_calibration_error, score, wilson
 from whydrive.vqa.explainer import Explainer
 from whydrive.vqa.train import TrainConfig, baseline, config_for, load_checkpoint, train_vqa
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "vqa-ad"
-CSV = SHARED / "VQA annotations" / "Autonomous_Driving_Question_Answering_Annotation_Training.csv"
-needs_shared = pytest.mark.skipif(not CSV.exists(), reason="../shared/datasets/vqa-ad absent")
-
 
 @pytest.fixture(scope="module")
 def small_vqa_ad(tmp_path_factory):
-    """Frames 1-4 of two segments per category (40 rows), imported with two protocols."""
-    root = tmp_path_factory.mktemp("vqa")
-    rows = list(csv.DictReader(CSV.open(encoding="utf-8-sig")))
-    keep = [r for r in rows if any(f"seg{s}_frame{f}." in r["Path"]
-                                   for s in (1, 2) for f in range(1, 5))]
-    sub = root / "sub.csv"
-    with sub.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
-    import_vqa_ad(sub, SHARED / "Training Data", root / "paper", protocol="paper",
-                  split="train")
-    import_vqa_ad(sub, SHARED / "Training Data", root / "neutral", protocol="neutral",
-                  split="train")
-    return root
+    return vqa_ad_subset(tmp_path_factory.mktemp("vqa"), ("paper", "neutral"))
 
 
 @needs_shared
@@ -112,3 +92,51 @@ def test_wilson_and_ece_hand_values():
     correct = np.array([1.0, 1.0, 1.0, 0.0])
     ece, _ = expected_calibration_error(conf, correct)
     assert ece == pytest.approx(0.5 * 0.05 + 0.5 * 0.05)
+
+
+def test_image_swap_gives_a_share_of_the_batch_another_image():
+    from whydrive.vqa.train import _swap_images
+
+    torch.manual_seed(0)
+    n = 400
+    batch = {"pooled": torch.arange(n, dtype=torch.float32).unsqueeze(1),
+             "grid": torch.arange(n, dtype=torch.float32).view(n, 1, 1, 1).repeat(1, 2, 3, 4),
+             "target": torch.zeros(n, dtype=torch.long)}
+    _swap_images(batch, 0.5)
+    moved = batch["pooled"][:, 0] != torch.arange(n)
+    assert 0.35 < moved.float().mean() < 0.6  # half chosen, a few swapped onto themselves
+    # The grid moves with its pooled vector, and every image still comes from the batch.
+    assert torch.equal(batch["grid"][:, 0, 0, 0], batch["pooled"][:, 0])
+    assert set(batch["pooled"][:, 0].long().tolist()) <= set(range(n))
+
+
+def test_crossval_folds_hold_out_whole_segments(tmp_path):
+    import csv
+
+    from whydrive.vqa.crossval import fold_splits
+
+    fields = ["Question_ID", "Question", "Type", "Answer", "Path", "Category", "Town",
+              "Segment", "PremiseTrue"]
+    with (tmp_path / "all.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for cat in ("go_straight", "turn_left"):
+            for seg in range(5):
+                for frame in range(3):
+                    w.writerow({"Question_ID": len(cat) * 100 + seg * 10 + frame,
+                                "Question": "q", "Type": "t", "Answer": "a",
+                                "Path": f"images/{cat}{seg}_{frame}.jpg", "Category": cat,
+                                "Town": "x", "Segment": f"{cat}_seg{seg}", "PremiseTrue": 1})
+    names = fold_splits(tmp_path, "all", 5)
+    assert len(names) == 5
+    tested = []
+    for train, test in names:
+        tr = list(csv.DictReader((tmp_path / f"{train}.csv").open()))
+        te = list(csv.DictReader((tmp_path / f"{test}.csv").open()))
+        assert len(tr) == 24 and len(te) == 6
+        assert not {r["Segment"] for r in tr} & {r["Segment"] for r in te}
+        assert sorted({r["Category"] for r in te}) == ["go_straight", "turn_left"]
+        tested += [r["Path"] for r in te]
+    assert len(tested) == len(set(tested)) == 30
+    with pytest.raises(ValueError, match="fewer than the 6 folds"):
+        fold_splits(tmp_path, "all", 6)

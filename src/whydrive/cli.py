@@ -253,10 +253,14 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                                 help="efficientnet-lite2 (default), "
                                                      "efficientnet-lite0 or vgg19"),
               vgg_weights: Path = typer.Option(None, "--vgg-weights",
-                                               help="local torchvision vgg19 state dict")) -> None:
+                                               help="local torchvision vgg19 state dict"),
+              image_swap: float = typer.Option(
+                  None, "--image-swap", help="share of training questions paired with another "
+                  "frame's image; default 0.5 for the paper protocol (its questions fix the "
+                  "answer), else 0")) -> None:
     """Train a VQA model on a dataset split (validation: whole segments; early stopping)."""
     _torch_setup()
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.train import TrainConfig, config_for, default_image_swap, train_vqa
 
     kw = {}
     if image_encoder:
@@ -266,7 +270,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         kw["input_hw"] = (224, 224)
     try:
         ckpt = train_vqa(data, out, config_for(model, **kw),
-                         TrainConfig(split=split, seed=seed, epochs=epochs))
+                         TrainConfig(split=split, seed=seed, epochs=epochs,
+                                     image_swap=default_image_swap(data) if image_swap is None
+                                     else image_swap))
     except ValueError as e:
         _fail(str(e))
     best = ckpt["history"][ckpt["best_epoch"]]
@@ -293,6 +299,29 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
     keys = ("n", "accuracy", "per_category", "confusion", "ci95", "ece", "baselines",
             "false_premise_corrected", "true_premise_answered")
     typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
+
+
+@vqa_app.command("crossval")
+def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset directory"),
+                 model: str = typer.Option("strong", "--model", help="paper or strong"),
+                 out: Path = typer.Option(..., "--out"),
+                 split: str = typer.Option("all", "--split", help="split to fold"),
+                 folds: int = typer.Option(5, "--folds"),
+                 seed: int = typer.Option(0, "--seed"),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """K-fold cross-validation by segment (e.g. on the imported VQA-AD frames)."""
+    _torch_setup()
+    from whydrive.vqa.crossval import cross_validate
+    from whydrive.vqa.train import TrainConfig, config_for, default_image_swap
+
+    try:
+        res = cross_validate(data, out, config_for(model),
+                             TrainConfig(seed=seed, image_swap=default_image_swap(data)),
+                             split=split, folds=folds, progress=not as_json)
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(json.dumps({k: v for k, v in res.items() if k != "per_fold"} if not as_json
+                          else res))
 
 
 @vqa_app.command("faithfulness")

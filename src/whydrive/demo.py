@@ -124,14 +124,15 @@ def step_datasets(console: Console, out: Path, drives: dict[str, Path]) -> dict[
 
 def step_vqa(console: Console, out: Path, datasets: dict[str, Path]) -> dict[str, dict]:
     from whydrive.vqa.evaluate import evaluate_vqa
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.train import TrainConfig, config_for, default_image_swap, train_vqa
 
     results = {}
     for name, kind, protocol in (("paper", "paper", "paper"),
                                  ("strong", "strong", "neutral")):
         model_dir = out / f"vqa-{name}-{protocol}"
         if not (model_dir / "model.pt").exists():
-            train_vqa(datasets[protocol], model_dir, config_for(kind), TrainConfig())
+            train_vqa(datasets[protocol], model_dir, config_for(kind),
+                      TrainConfig(image_swap=default_image_swap(datasets[protocol])))
         report = out / f"report-{name}-{protocol}"
         metrics = report / "metrics.json"
         if metrics.exists():

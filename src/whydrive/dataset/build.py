@@ -29,8 +29,14 @@ from whydrive.world.maneuver import MANEUVERS, Maneuver
 PAPER_TRAIN_SEGMENTS = 5
 PAPER_SEGMENT_FRAMES = 10
 PAPER_TEST_PER_CATEGORY = 20
-PREV_OFFSET_FRAMES = 3
-"""The previous frame kept beside each sample: 0.1 s earlier at 30 frames/s."""
+PREV_OFFSET_S = 0.1
+"""The previous frame kept beside each sample is this much earlier (3 frames at the
+paper's 30 frames/s), whatever the drive's frame rate: the motion between the two is what
+the strong model reads the yaw rate from."""
+
+
+def prev_offset_frames(fps: float) -> int:
+    return max(1, round(PREV_OFFSET_S * fps))
 
 
 @dataclass(frozen=True)
@@ -63,7 +69,8 @@ def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
         df["source"] = [str(log.root / p) for p in df["image"]]
         parts.append(df)
         sources.append({"path": str(Path(d)), "town": log.town, "seed": log.info["seed"],
-                        "driver": log.info["driver"], "episodes": len(log.episodes)})
+                        "driver": log.info["driver"], "episodes": len(log.episodes),
+                        "fps": log.fps, "index": i})
     if not parts:
         raise ValueError("no finished episodes in the given drives")
     return pd.concat(parts, ignore_index=True), sources
@@ -215,13 +222,14 @@ def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -
     source_of = {(d, e, f): src for d, e, f, src in
                  zip(frames["drive"], frames["episode"], frames["frame"], frames["source"],
                      strict=True)}
+    fps_of = {src["index"]: src["fps"] for src in sources}
     key = 0
     for split, paraphrase in splits:
         rows = chosen[chosen["split"] == ("test" if split == "test_paraphrase" else split)]
         for r in rows.itertuples():
             m = Maneuver(r.maneuver)
             image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
-            prev = max(0, r.frame - PREV_OFFSET_FRAMES)
+            prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive]))
             prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
             s = Sample(split, Path(r.source), image, r.town, m.value, r.segment, key,
                        Path(source_of[(r.drive, r.episode, prev)]), prev_image)

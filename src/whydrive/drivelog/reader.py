@@ -32,6 +32,11 @@ class DriveLog:
     def town(self) -> str:
         return self.info["town"]
 
+    @property
+    def fps(self) -> float:
+        """Camera frames per second of the drive."""
+        return float(self.info["config"]["fps"])
+
     @cached_property
     def episodes(self) -> list[dict]:
         """Finished episodes, in episode order."""

@@ -171,8 +171,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
         log = ForensicLog(db_path)
         ans = Answerer(explainer, log, frames_dir, encode_interval_s)
         live = LiveDrive(town, make_driver, ans.offer, ans.explain_now, width, height,
-                         appearance=appearance, seed=seed,
-                         prev_offset=explainer.config.prev_offset)
+                         appearance=appearance, seed=seed)
         state.update(log=log, ans=ans, live=live)
         ans.start()
         live.start()
@@ -349,10 +348,12 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
             snap = await asyncio.to_thread(replay.snapshot, episode, index)
         except (KeyError, IndexError) as e:
             raise HTTPException(404, f"no frame {index} in episode {episode}") from e
+        from whydrive.dataset.build import prev_offset_frames
+
+        back = prev_offset_frames(replay.log.fps)
         prev = None
-        if index >= explainer.config.prev_offset:
-            prev = await asyncio.to_thread(replay.snapshot, episode,
-                                           index - explainer.config.prev_offset)
+        if index >= back:
+            prev = await asyncio.to_thread(replay.snapshot, episode, index - back)
         feats = await asyncio.to_thread(ans.encode, snap, prev)
         return await asyncio.wrap_future(ans.submit(req.question, "replay", at=snap,
                                                     features=feats))

@@ -151,7 +151,7 @@ class Answerer:
     # ---- encoding ---------------------------------------------------------------------
 
     def offer(self, snap: Snapshot, prev: Snapshot | None) -> None:
-        """The newest frame (and the one `prev_offset` frames before it); encoded when the
+        """The newest frame (and the one about 0.1 s before it); encoded when the
         encode thread is next due."""
         with self._enc_lock:
             self._enc_pending = (snap, prev)
@@ -300,12 +300,12 @@ class LiveDrive(threading.Thread):
                  Snapshot | None], None], on_maneuver: Callable[[Snapshot, Snapshot | None],
                                                                 None],
                  width: int = 640, height: int = 480, render_every: int = 2,
-                 appearance: str = "noon", seed: int = 0, prev_offset: int = 3) -> None:
+                 appearance: str = "noon", seed: int = 0, prev_offset_s: float = 0.1) -> None:
         super().__init__(name="live-drive", daemon=True)
         self.town, self.make_driver = town, make_driver
         self.on_frame, self.on_maneuver = on_frame, on_maneuver
         self.width, self.height, self.render_every = width, height, render_every
-        self.appearance, self.seed, self.prev_offset = appearance, seed, prev_offset
+        self.appearance, self.seed, self.prev_offset_s = appearance, seed, prev_offset_s
         self.paused = threading.Event()
         self.stopped = threading.Event()
         self.latest: Snapshot | None = None
@@ -313,7 +313,9 @@ class LiveDrive(threading.Thread):
         self.frames_rendered = 0
         self.error: str | None = None
         self.cond = threading.Condition()
-        self._recent: deque[Snapshot] = deque(maxlen=prev_offset + 1)
+        # (sim step, snapshot) of the last frames: the previous frame handed on with each one
+        # is the one nearest `prev_offset_s` earlier, as in the datasets the model learnt on.
+        self._recent: deque[tuple[int, Snapshot]] = deque(maxlen=8)
 
     def run(self) -> None:
         try:
@@ -336,6 +338,7 @@ class LiveDrive(threading.Thread):
                 obs, info = env.reset(seed=self.seed * 1_000_003 + episode)
                 reset()
                 self.route = env.route
+                self._recent.clear()
                 maneuver, step, done = None, 0, False
                 next_t = time.monotonic()
                 while not done and not self.stopped.is_set():
@@ -350,8 +353,10 @@ class LiveDrive(threading.Thread):
                         frame = cam.render(info["x"], info["y"], info["yaw"])
                         snap = Snapshot(frame_id, frame, jpeg(frame), dict(info),
                                         episode=episode)
-                        prev = self._recent[0] if self._recent else None
-                        self._recent.append(snap)
+                        want = step - self.prev_offset_s / dt
+                        prev = min(self._recent, key=lambda r: (abs(r[0] - want), r[0]),
+                                   default=(0, None))[1]
+                        self._recent.append((step, snap))
                         with self.cond:
                             self.latest = snap
                             self.frames_rendered += 1

@@ -1,8 +1,9 @@
 """Reading dataset splits for VQA, and the image-feature cache.
 
 Image features are computed once per dataset and encoder, and cached under
-`DIR/features/<encoder>-<H>x<W>/` (index.json + tensors), with the mirrored frames'
-features beside them (key prefix `mirror:`) for the strong model's augmentation.
+`DIR/features/<encoder>-<H>x<W>/` (index.json naming chunk files of tensors and keys),
+with the mirrored frames' features beside them (key prefix `mirror:`) for the strong
+model's augmentation.
 """
 
 from __future__ import annotations
@@ -109,18 +110,40 @@ class FeatureCache:
         self.keys: list[str] = []
         self.pooled = torch.zeros(0, encoder.channels)
         self.grid: torch.Tensor | None = None
-        if (self.dir / "index.json").exists():
-            self.keys = json.loads((self.dir / "index.json").read_text())
-            data = torch.load(self.dir / "features.pt", weights_only=True)
-            self.pooled, self.grid = data["pooled"], data["grid"]
+        self.chunks: list[str] = []
+        index = self.dir / "index.json"
+        if index.exists():
+            # index.json names the chunk files in order; each chunk is written before the
+            # index that names it, so an interrupted run loses at most the chunk in hand.
+            chunks = json.loads(index.read_text())
+            if chunks and not str(chunks[0]).endswith(".pt"):  # the first, one-file layout
+                data = torch.load(self.dir / "features.pt", weights_only=True)
+                self._add(chunks, [data["pooled"]], [data["grid"]])
+                (self.dir / "features.pt").unlink()
+                chunks = list(self.chunks)
+                self.keys, self.chunks = [], []
+            ps, gs = [], []
+            for name in chunks:
+                data = torch.load(self.dir / name, weights_only=True)
+                ps.append(data["pooled"])
+                gs.append(data["grid"])
+                self.keys += data["keys"]
+            self.pooled, self.grid = torch.cat(ps), torch.cat(gs)
+            self.chunks = chunks
         self.pos = {k: i for i, k in enumerate(self.keys)}
 
-    def ensure(self, keys: list[str], batch: int = 16, progress: bool = True) -> None:
-        """Compute the features of `keys` ('images/..' or 'mirror:images/..') not cached."""
+    def ensure(self, keys: list[str], batch: int = 16, progress: bool = True,
+               save_every_s: float = 60.0) -> None:
+        """Compute the features of `keys` ('images/..' or 'mirror:images/..') not cached.
+        What is computed is saved every `save_every_s`, so an interrupted run resumes."""
+        import time
+
         todo = sorted({k for k in keys if k not in self.pos})
         if not todo:
             return
+        done: list[str] = []
         pooled, grids = [], []
+        last = time.monotonic()
         for i in tqdm(range(0, len(todo), batch), desc=f"features ({self.encoder.name})",
                       disable=not progress, unit="batch"):
             frames = []
@@ -131,16 +154,30 @@ class FeatureCache:
             p, g = self.encoder.encode(frames)
             pooled.append(p.float())
             grids.append(g.half())
+            done += todo[i:i + batch]
+            if time.monotonic() - last > save_every_s:
+                self._add(done, pooled, grids)
+                done, pooled, grids = [], [], []
+                last = time.monotonic()
+        if done:
+            self._add(done, pooled, grids)
+
+    def _add(self, keys: list[str], pooled: list[torch.Tensor], grids: list[torch.Tensor]
+             ) -> None:
         new_p, new_g = torch.cat(pooled), torch.cat(grids)
         self.pooled = torch.cat([self.pooled, new_p]) if len(self.keys) else new_p
         self.grid = torch.cat([self.grid, new_g]) if self.grid is not None else new_g
-        self.keys += todo
+        self.keys = self.keys + keys
         self.pos = {k: i for i, k in enumerate(self.keys)}
         self.dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.dir / "features.pt.tmp"
-        torch.save({"pooled": self.pooled, "grid": self.grid}, tmp)
-        os.replace(tmp, self.dir / "features.pt")
-        (self.dir / "index.json").write_text(json.dumps(self.keys))
+        name = f"features-{len(self.chunks):04d}.pt"
+        tmp = self.dir / (name + ".tmp")
+        torch.save({"pooled": new_p, "grid": new_g, "keys": keys}, tmp)
+        os.replace(tmp, self.dir / name)
+        self.chunks.append(name)
+        tmp = self.dir / "index.json.tmp"
+        tmp.write_text(json.dumps(self.chunks))
+        os.replace(tmp, self.dir / "index.json")
 
     def get(self, keys: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         idx = torch.tensor([self.pos[k] for k in keys])

@@ -11,6 +11,7 @@ import itertools
 import json
 import math
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,7 +139,9 @@ def evaluate_vqa(model_dir: str | Path, data: str | Path, split: str = "test",
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
         for which in ("question_only", "image_only"):
-            b = train_vqa(tdata, "", baseline(mcfg, which), tcfg, progress=progress, save=False)
+            # An image-only model has nothing but the image: swapping it would be noise.
+            bt = replace(tcfg, image_swap=0.0) if which == "image_only" else tcfg
+            b = train_vqa(tdata, "", baseline(mcfg, which), bt, progress=progress, save=False)
             from whydrive.vqa.train import model_from_checkpoint
 
             bm = model_from_checkpoint(b)

@@ -5,6 +5,7 @@ probabilities out. The dashboard, `vqa ask` and the faithfulness checks all go t
 from __future__ import annotations
 
 import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,26 @@ class Explainer:
         self.sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
+        # A live stream asks about frame t with frame t-3 as the previous one: keeping the
+        # last few frames' features means each frame goes through the CNN once.
+        self._features: OrderedDict[bytes, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.feature_cache_size = 16
+
+    def _encode(self, frames: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = [hashlib.blake2b(np.ascontiguousarray(f).data, digest_size=16,
+                                person=repr(f.shape).encode()[:16]).digest() for f in frames]
+        todo = [i for i, k in enumerate(keys) if k not in self._features]
+        todo = [i for n, i in enumerate(todo) if keys[i] not in {keys[j] for j in todo[:n]}]
+        if todo:
+            pooled, grid = self.encoder.encode([frames[i] for i in todo])
+            for n, i in enumerate(todo):
+                self._features[keys[i]] = (pooled[n], grid[n])
+        for k in keys:
+            self._features.move_to_end(k)
+        while len(self._features) > max(self.feature_cache_size, len(keys)):
+            self._features.popitem(last=False)
+        got = [self._features[k] for k in keys]
+        return torch.stack([g[0] for g in got]), torch.stack([g[1] for g in got])
 
     def unknown_words(self, question: str) -> list[str]:
         """Words the paper model has never seen (the strong model's encoder knows them)."""
@@ -52,8 +73,7 @@ class Explainer:
         if prev_frames is None:
             prev_frames = frames
         need_prev = cfg.kind == "strong" and cfg.use_prev_frame
-        pooled, grid = self.encoder.encode(list(frames) + (list(prev_frames) if need_prev
-                                                           else []))
+        pooled, grid = self._encode(list(frames) + (list(prev_frames) if need_prev else []))
         n = len(frames)
         batch = {"pooled": pooled[:n], "grid": grid[:n]}
         if need_prev:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from whydrive.dataset.build import prev_offset_frames
 from whydrive.dataset.protocols import maneuver_of_answer
 from whydrive.drivelog.reader import DriveLog
 from whydrive.vqa.encoders import load_rgb
@@ -26,7 +27,6 @@ from whydrive.vqa.explainer import Explainer
 from whydrive.world.maneuver import MANEUVERS, Maneuver
 
 WHY = "Why is the car doing this?"
-PREV_FRAMES = 3
 
 
 def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarray]:
@@ -38,15 +38,13 @@ def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarr
     return names, probs.max(1)
 
 
-def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 10,
-                 batch: int = 16, seed: int = 0, progress: bool = True
-                 ) -> tuple[dict, pd.DataFrame]:
-    from tqdm import tqdm
-
-    ex = Explainer(model_dir)
+def sample_frames(drives: list[str | Path], every: int) -> pd.DataFrame:
+    """Every k-th frame of every episode, with its logged maneuver, segment and whether it
+    lies at a segment boundary (the first or last two frames of a maneuver)."""
     rows = []
     for d in drives:
         log = DriveLog(d)
+        back = prev_offset_frames(log.fps)
         for rec in log.episodes:
             t = log.table(rec["episode"]).sort_values("frame").reset_index(drop=True)
             seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
@@ -61,14 +59,25 @@ def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 1
                                               (i >= 1 and first[i - 1]) or
                                               (i + 1 < len(t) and last[i + 1])),
                              "image": str(log.root / t["image"][i]),
-                             "prev": str(log.root / t["image"][max(0, i - PREV_FRAMES)])})
-    df = pd.DataFrame(rows)
+                             "prev": str(log.root / t["image"][max(0, i - back)])})
+    if not rows:
+        raise ValueError(f"{', '.join(map(str, drives))}: no frames to explain")
+    return pd.DataFrame(rows)
+
+
+def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int = 0,
+                   progress: bool = True) -> pd.DataFrame:
+    """Adds the answered maneuver and its confidence for the frame, its mirror and the
+    blank, noise and shuffled controls."""
+    from tqdm import tqdm
+
     rng = np.random.default_rng(seed)
     shuffled = rng.permutation(len(df))
     out = {k: [] for k in ("pred", "conf", "mirror_pred", "blank_pred", "blank_conf",
                            "noise_pred", "noise_conf", "shuf_pred", "shuf_conf")}
     blank = None
-    for s in tqdm(range(0, len(df), batch), desc="faithfulness", disable=not progress):
+    for s in tqdm(range(0, len(df), batch), desc=f"faithfulness ({ex.config.kind})",
+                  disable=not progress):
         part = df.iloc[s:s + batch]
         frames = [load_rgb(p) for p in part["image"]]
         prevs = [load_rgb(p) for p in part["prev"]]
@@ -88,39 +97,70 @@ def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 1
             out[key + "pred"] += names
             if key + "conf" in out:
                 out[key + "conf"] += list(conf)
+    df = df.copy()
     for k, v in out.items():
         df[k] = v
+    return df
+
+
+def _balanced(pred: pd.Series, truth: pd.Series) -> float:
+    """Mean over logged categories of the share answered right (chance: 1 / categories)."""
+    return float(np.mean([(pred[truth == c] == c).mean() for c in sorted(set(truth))]))
+
+
+def summarize(df: pd.DataFrame) -> dict:
+    """The faithfulness measures of explained frames (see `explain_frames`).
+
+    `chance` is the accuracy of always giving the most common logged maneuver: what an
+    answer that ignores the image can reach. The `balanced_` measures average over
+    categories, where chance is 1 / categories."""
+    df = df.copy()
     df["agree"] = df["pred"] == df["maneuver"]
-    df["mirror_expected"] = [Maneuver(m).mirrored().value for m in df["pred"].fillna(
-        "go_straight")]
+    df["mirror_expected"] = [Maneuver(m).mirrored().value if isinstance(m, str) else None
+                            for m in df["pred"]]
     df["mirror_ok"] = df["mirror_pred"] == df["mirror_expected"]
     flips, pairs = 0, 0
-    for _, g in df.groupby("segment"):
+    for _, g in df.groupby("segment", sort=False):
         p = list(g["pred"])
         pairs += max(0, len(p) - 1)
         flips += sum(a != b for a, b in itertools.pairwise(p))
-    shuf_truth = df["maneuver"].to_numpy()
-    res = {
+    truth = df["maneuver"]
+    cats = sorted(set(truth))
+    return {
         "frames": len(df),
         "agreement": float(df["agree"].mean()),
-        "per_category": {m.value: float(df.loc[df["maneuver"] == m.value, "agree"].mean())
-                         for m in MANEUVERS if (df["maneuver"] == m.value).any()},
+        "per_category": {m.value: float(df.loc[truth == m.value, "agree"].mean())
+                         for m in MANEUVERS if (truth == m.value).any()},
         "boundary_agreement": float(df.loc[df["boundary"], "agree"].mean())
         if df["boundary"].any() else None,
-        "interior_agreement": float(df.loc[~df["boundary"], "agree"].mean()),
+        "interior_agreement": float(df.loc[~df["boundary"], "agree"].mean())
+        if (~df["boundary"]).any() else None,
         "mirror_swap_rate": float(df["mirror_ok"].mean()),
-        "blank_accuracy": float((df["blank_pred"] == shuf_truth).mean()),
-        "noise_accuracy": float((df["noise_pred"] == shuf_truth).mean()),
-        "shuffled_accuracy": float((df["shuf_pred"] == shuf_truth).mean()),
-        "chance": float(df["maneuver"].value_counts(normalize=True).max()),
+        "blank_accuracy": float((df["blank_pred"] == truth).mean()),
+        "noise_accuracy": float((df["noise_pred"] == truth).mean()),
+        "shuffled_accuracy": float((df["shuf_pred"] == truth).mean()),
+        "chance": float(truth.value_counts(normalize=True).max()),
+        "balanced_agreement": _balanced(df["pred"], truth),
+        "balanced_blank_accuracy": _balanced(df["blank_pred"], truth),
+        "balanced_noise_accuracy": _balanced(df["noise_pred"], truth),
+        "balanced_shuffled_accuracy": _balanced(df["shuf_pred"], truth),
+        "balanced_chance": 1.0 / len(cats),
         "confidence": float(np.mean(df["conf"])),
         "blank_confidence": float(np.mean(df["blank_conf"])),
         "noise_confidence": float(np.mean(df["noise_conf"])),
         "shuffled_confidence": float(np.mean(df["shuf_conf"])),
         "flip_rate": flips / pairs if pairs else 0.0,
-        "model": ex.config.kind,
-        "every": every,
     }
+
+
+def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 10,
+                 batch: int = 16, seed: int = 0, progress: bool = True
+                 ) -> tuple[dict, pd.DataFrame]:
+    ex = Explainer(model_dir)
+    df = explain_frames(ex, sample_frames(drives, every), batch, seed, progress)
+    res = summarize(df)
+    res.update(model=ex.config.kind, every=every)
+    df["agree"] = df["pred"] == df["maneuver"]
     return res, df
 
 
@@ -134,7 +174,10 @@ def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataF
     cats = [m.value for m in MANEUVERS]
     keys = ("frames", "agreement", "boundary_agreement", "interior_agreement",
             "mirror_swap_rate", "blank_accuracy", "noise_accuracy", "shuffled_accuracy",
-            "chance", "confidence", "blank_confidence", "shuffled_confidence", "flip_rate")
+            "chance", "balanced_agreement", "balanced_blank_accuracy",
+            "balanced_noise_accuracy", "balanced_shuffled_accuracy", "balanced_chance",
+            "confidence", "blank_confidence", "noise_confidence", "shuffled_confidence",
+            "flip_rate")
     names = list(results)
     lines = ["# Faithfulness on the agent's drives", "",
              "| measure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -143,13 +186,23 @@ def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataF
         lines.append(f"| {k} | " + " | ".join("" if v is None else (f"{v:.3f}" if
                                                isinstance(v, float) else str(v))
                                                for v in vals) + " |")
+    for c in cats:
+        vals = [results[n][0]["per_category"].get(c) for n in names]
+        lines.append(f"| agreement: {c} | " + " | ".join("" if v is None else f"{v:.3f}"
+                                                        for v in vals) + " |")
+    lines += ["", "`chance`: always giving the most common logged maneuver. `balanced_`: the "
+              "mean over categories, where chance is `balanced_chance`. The mirror swap rate "
+              "counts mirrored frames whose answer is the original answer with left and right "
+              "swapped. Flip rate: answers that change between consecutive explained frames "
+              "of one maneuver segment."]
     for n in names:
         res, df = results[n]
         fig, ax = plt.subplots(figsize=(12, 2.2))
         ep = df[(df["drive"] == df["drive"].iloc[0]) & (df["episode"] == df["episode"].iloc[0])]
         ax.scatter(ep["t_s"], [cats.index(m) for m in ep["maneuver"]], s=12, label="logged",
                    color="black")
-        ax.scatter(ep["t_s"], [cats.index(m) + 0.2 if m else -1 for m in ep["pred"]], s=12,
+        ax.scatter(ep["t_s"], [cats.index(m) + 0.2 if isinstance(m, str) else -1
+                                     for m in ep["pred"]], s=12,
                    label="answer", color="C3")
         ax.set_yticks(range(len(cats)), cats, fontsize=6)
         ax.set_xlabel("time (s)")

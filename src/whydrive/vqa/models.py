@@ -36,8 +36,8 @@ class ModelConfig:
     use_image: bool = True
     use_question: bool = True
     use_prev_frame: bool = True
-    """strong only: also look at the frame `prev_offset` frames earlier."""
-    prev_offset: int = 3
+    """strong only: also look at the dataset's previous frame (0.1 s earlier, see
+    `whydrive.dataset.build.PREV_OFFSET_S`)."""
     mirror_augment: bool = True
     """strong only: train on mirrored frames too, with left and right swapped."""
     embed_dim: int = 300

@@ -46,6 +46,12 @@ class TrainConfig:
     """Stop early once the validation loss is below this: nothing is left to learn."""
     min_steps_per_epoch: int = 20
     """Small datasets (the paper's 250 frames) repeat within an epoch to reach this."""
+    image_swap: float = 0.0
+    """Share of training examples whose image is replaced by another example's (answer
+    kept). Under the paper's protocol the question alone fixes the answer, and the image is
+    a shortcut the LSTM never has to beat: 250 town01 frames are learnt in a few epochs and
+    unseen town02 frames then sway the answer (72/100 without swapping). Swapping makes the
+    model learn the question. Leave it at 0 where answers depend on the image."""
     seed: int = 0
 
 
@@ -63,6 +69,13 @@ def config_for(kind: str, **kw) -> ModelConfig:
     if kind == "strong":
         return strong_config(**kw)
     raise ValueError(f"model is {kind!r}, expected paper or strong")
+
+
+def default_image_swap(data: str | Path) -> float:
+    """0.5 for datasets whose questions fix their answers (the paper protocol), else 0."""
+    info = Path(data) / "meta" / "info.json"
+    protocol = json.loads(info.read_text()).get("protocol") if info.exists() else None
+    return 0.5 if protocol == "paper" else 0.0
 
 
 def split_segments(items: list[Item], fraction: float, seed: int) -> tuple[list, list]:
@@ -161,6 +174,17 @@ def fit_temperature(logits: torch.Tensor, targets: torch.Tensor) -> float:
     return best_t
 
 
+def _swap_images(batch: dict, share: float) -> None:
+    """Give a `share` of the batch another example's image features, in place."""
+    n = batch["target"].shape[0]
+    swap = torch.rand(n) < share
+    other = torch.randperm(n)
+    for key in ("pooled", "grid", "prev_grid"):
+        if key in batch:
+            batch[key] = torch.where(swap.view(-1, *[1] * (batch[key].dim() - 1)),
+                                     batch[key][other], batch[key])
+
+
 def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig,
               progress: bool = True, save: bool = True) -> dict:
     """Train one model; returns the checkpoint dict (also saved to `out/model.pt`)."""
@@ -199,6 +223,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         total, n = 0.0, 0
         for i in range(0, len(order), tcfg.batch_size):
             b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]])
+            if tcfg.image_swap > 0:
+                _swap_images(b, tcfg.image_swap)
             loss = F.cross_entropy(model(b), b["target"], ignore_index=-100)
             opt.zero_grad()
             loss.backward()

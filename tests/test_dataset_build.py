@@ -92,3 +92,27 @@ def test_sized_split_is_balanced_and_questions_follow_the_protocol(drives, tmp_p
     assert len(prem) == 5 * 100 and sum(r["PremiseTrue"] == "0" for r in prem) == 400
     info = json.loads((tmp_path / "p" / "meta" / "info.json").read_text())
     assert info["format"] == "whydrive.dataset" and info["protocol"] == "premise"
+
+
+def test_boundary_extra_adds_training_frames_near_maneuver_ends(drives, tmp_path):
+    from whydrive.dataset.build import load_frames, segments
+
+    srcs = [drives["town01"], drives["town02"]]
+    build_dataset(srcs, tmp_path / "a", BuildConfig(protocol="neutral", size="200"))
+    build_dataset(srcs, tmp_path / "b", BuildConfig(protocol="neutral", size="200",
+                                                    boundary_extra=0.5))
+    a = {r["Path"] for r in rows(tmp_path / "a" / "train.csv")}
+    b = {r["Path"] for r in rows(tmp_path / "b" / "train.csv")}
+    assert a < b and len(b - a) == 5 * 16  # 32 training frames per category, half again
+    def test_rows(ds):
+        return [(r["Path"], r["Question"], r["Answer"]) for r in rows(tmp_path / ds / "test.csv")]
+
+    assert test_rows("a") == test_rows("b")
+    frames, _ = load_frames(srcs)
+    seg = segments(frames, 2.0, 0.0).set_index(["drive", "episode", "frame"])
+    for path in b - a:
+        d, e, f = re.match(r".*/d(\d+)_e(\d+)_(\d+)\.jpg", path).groups()
+        assert seg.loc[(int(d), int(e), int(f)), "edge_s"] < 0.5
+    cats = pd.Series([r["Category"] for r in rows(tmp_path / "b" / "train.csv")
+                      if r["Path"] in b - a])
+    assert set(cats.value_counts() // 3) == {16}

@@ -10,7 +10,14 @@ from conftest import needs_shared, vqa_ad_subset
 from whydrive.vqa.encoders import VGG19Encoder, load_rgb
 from whydrive.vqa.evaluate import expected_calibration_error, score, wilson
 from whydrive.vqa.explainer import Explainer
-from whydrive.vqa.train import TrainConfig, baseline, config_for, load_checkpoint, train_vqa
+from whydrive.vqa.train import (
+    CHECKPOINT_VERSION,
+    TrainConfig,
+    baseline,
+    config_for,
+    load_checkpoint,
+    train_vqa,
+)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +68,7 @@ def test_checkpoint_from_other_code_is_refused(small_vqa_ad, tmp_path):
     torch.save(ck, tmp_path / "m" / "model.pt")
     with pytest.raises(ValueError, match="does not match this code"):
         load_checkpoint(tmp_path / "m")
-    ck["version"] = 1
+    ck["version"] = CHECKPOINT_VERSION
     ck["model_config"]["attention_heads"] = 4
     torch.save(ck, tmp_path / "m" / "model.pt")
     with pytest.raises(ValueError, match="unknown field 'attention_heads'"):

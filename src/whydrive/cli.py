@@ -202,12 +202,16 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                                                help="paper, neutral or premise"),
                   out: Path = typer.Option(..., "--out"),
                   size: str = typer.Option("paper", "--size", help="paper or a frame count"),
-                  seed: int = typer.Option(0, "--seed")) -> None:
+                  seed: int = typer.Option(0, "--seed"),
+                  boundary_extra: float = typer.Option(
+                      0.0, "--boundary-extra", help="extra training frames from the last "
+                      "0.5 s of maneuvers, as a share of each category's (e.g. 0.4)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
 
     try:
-        card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size, seed=seed))
+        card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size, seed=seed,
+                                                      boundary_extra=boundary_extra))
     except ValueError as e:
         _fail(str(e))
     typer.echo(json.dumps({"out": str(out), **card}))

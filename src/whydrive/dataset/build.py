@@ -56,6 +56,14 @@ class BuildConfig:
     """Share of training-town episodes held out for the test split."""
     paraphrase: bool = True
     """Also write `test_paraphrase`: the test frames asked with held-out templates."""
+    boundary_extra: float = 0.0
+    """Extra training frames per category (as a share of its training frames) drawn from
+    within `boundary_zone_s` of a segment's ends, the margin included. Uniform sampling
+    almost never picks the last half second of a long straight before a curve, yet that is
+    where a live explainer is most often wrong (the agent steers before the lane bends).
+    They are drawn after every other frame, so the rest of the dataset is unchanged; test
+    splits never get them."""
+    boundary_zone_s: float = 0.5
 
 
 def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
@@ -90,8 +98,8 @@ def segments(frames: pd.DataFrame, margin_s: float, boundary_s: float = 0.0) -> 
     near_bad = bad_end & (seg_last_t > end_t - margin_s)
     seg_first_t = seg["t_s"].transform("min")
     df["safe"] = ~near_bad
-    df["inside"] = ((df["t_s"] - seg_first_t >= boundary_s - 1e-9)
-                    & (seg_last_t - df["t_s"] >= boundary_s - 1e-9))
+    df["edge_s"] = np.minimum(df["t_s"] - seg_first_t, seg_last_t - df["t_s"])
+    df["inside"] = df["edge_s"] >= boundary_s - 1e-9
     df["segment"] = [f"{t}-d{d}-e{e}-s{s}" for t, d, e, s in
                      zip(df["town"], df["drive"], df["episode"], df["segment_index"],
                          strict=True)]
@@ -203,7 +211,19 @@ def select_frames(df: pd.DataFrame, cfg: BuildConfig) -> pd.DataFrame:
                              & (safe["maneuver"] == m.value)]
                 picked.append(_sample_uniform(cands, n, rng, f"{m.value} test frames in "
                                                              f"{town}").assign(split="test"))
-    return pd.concat(picked, ignore_index=True)
+        if cfg.boundary_extra > 0:
+            taken = set(pd.concat(picked)["segment"] + ":" +
+                        pd.concat(picked)["frame"].astype(str))
+            near = df[df["safe"] & (df["pool"] == "train") & (df["edge_s"] < cfg.boundary_zone_s)]
+            near = near[~(near["segment"] + ":" + near["frame"].astype(str)).isin(taken)]
+            for m in MANEUVERS:
+                cands = near[near["maneuver"] == m.value]
+                picked.append(_sample_uniform(cands, round(n_train * cfg.boundary_extra), rng,
+                                              f"{m.value} boundary train frames")
+                              .assign(split="train", extra=True))
+    out = pd.concat(picked, ignore_index=True)
+    out["extra"] = out["extra"].fillna(False).astype(bool) if "extra" in out else False
+    return out
 
 
 def _even(n: int, k: int) -> list[int]:
@@ -217,15 +237,20 @@ def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -
     frames, sources = load_frames(drives)
     chosen = select_frames(segments(frames, cfg.safety_margin_s, cfg.boundary_margin_s), cfg)
     samples = []
-    splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
-                                                    if cfg.paraphrase else [])
+    # (split, paraphrased, boundary extras): the extras come last so that every other
+    # frame keeps its key, hence its question templates, whether or not they are asked for.
+    splits = [("train", False, False), ("test", False, False)] + (
+        [("test_paraphrase", True, False)] if cfg.paraphrase else []) + [("train", False, True)]
+    if "extra" not in chosen:
+        chosen["extra"] = False
     source_of = {(d, e, f): src for d, e, f, src in
                  zip(frames["drive"], frames["episode"], frames["frame"], frames["source"],
                      strict=True)}
     fps_of = {src["index"]: src["fps"] for src in sources}
     key = 0
-    for split, paraphrase in splits:
-        rows = chosen[chosen["split"] == ("test" if split == "test_paraphrase" else split)]
+    for split, paraphrase, extra in splits:
+        rows = chosen[(chosen["split"] == ("test" if split == "test_paraphrase" else split))
+                      & (chosen["extra"] == extra)]
         for r in rows.itertuples():
             m = Maneuver(r.maneuver)
             image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"

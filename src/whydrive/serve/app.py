@@ -369,4 +369,7 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
     import uvicorn
 
     app = create_app(agent, model, town, db, drive)
-    uvicorn.run(app, host=host, port=port, log_level="info")
+    # uvloop and httptools (C) instead of asyncio and h11 (pure Python), and no access log:
+    # on 2 cores the event loop's own work per request is what 20 passengers wait for.
+    uvicorn.run(app, host=host, port=port, log_level="info", loop="uvloop", http="httptools",
+                access_log=False)

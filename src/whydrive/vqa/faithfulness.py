@@ -73,30 +73,45 @@ def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int =
 
     rng = np.random.default_rng(seed)
     shuffled = rng.permutation(len(df))
-    out = {k: [] for k in ("pred", "conf", "mirror_pred", "blank_pred", "blank_conf",
-                           "noise_pred", "noise_conf", "shuf_pred", "shuf_conf")}
+    out: dict[str, list] = {k: [] for k in ("pred", "conf", "mirror_pred", "blank_pred",
+                                            "blank_conf", "noise_pred", "noise_conf",
+                                            "shuf_pred", "shuf_conf")}
+    # Every frame's features stay cached, so the shuffled control (other frames' images)
+    # and the blank one cost no second pass through the CNN.
+    size_before = ex.feature_cache_size
+    ex.feature_cache_size = 2 * len(df) + 64
     blank = None
-    for s in tqdm(range(0, len(df), batch), desc=f"faithfulness ({ex.config.kind})",
-                  disable=not progress):
-        part = df.iloc[s:s + batch]
-        frames = [load_rgb(p) for p in part["image"]]
-        prevs = [load_rgb(p) for p in part["prev"]]
-        if blank is None:
-            blank = np.full_like(frames[0], 127)
-        q = [WHY] * len(frames)
-        for key, imgs, pimgs in (
-                ("", frames, prevs),
-                ("mirror_", [np.ascontiguousarray(f[:, ::-1]) for f in frames],
-                 [np.ascontiguousarray(f[:, ::-1]) for f in prevs]),
-                ("blank_", [blank] * len(frames), [blank] * len(frames)),
-                ("noise_", [rng.integers(0, 256, f.shape, dtype=np.uint8) for f in frames],
-                 None),
-                ("shuf_", [load_rgb(df["image"].iloc[shuffled[s + k]]) for k in range(len(part))],
-                 [load_rgb(df["prev"].iloc[shuffled[s + k]]) for k in range(len(part))])):
-            names, conf = _named(ex, ex.probabilities(imgs, q, pimgs))
-            out[key + "pred"] += names
-            if key + "conf" in out:
-                out[key + "conf"] += list(conf)
+    try:
+        for part_name, parts in (("", ("", "mirror_", "blank_", "noise_")), ("shuffled",
+                                                                              ("shuf_",))):
+            for s in tqdm(range(0, len(df), batch), disable=not progress,
+                          desc=f"faithfulness {part_name or 'frames'} ({ex.config.kind})"):
+                part = df.iloc[s:s + batch]
+                q = [WHY] * len(part)
+                if "shuf_" in parts:
+                    other = df.iloc[shuffled[s:s + len(part)]]
+                    variants = {"shuf_": ([load_rgb(p) for p in other["image"]],
+                                          [load_rgb(p) for p in other["prev"]])}
+                else:
+                    frames = [load_rgb(p) for p in part["image"]]
+                    prevs = [load_rgb(p) for p in part["prev"]]
+                    if blank is None:
+                        blank = np.full_like(frames[0], 127)
+                    variants = {
+                        "": (frames, prevs),
+                        "mirror_": ([np.ascontiguousarray(f[:, ::-1]) for f in frames],
+                                    [np.ascontiguousarray(f[:, ::-1]) for f in prevs]),
+                        "blank_": ([blank] * len(frames), [blank] * len(frames)),
+                        "noise_": ([rng.integers(0, 256, f.shape, dtype=np.uint8)
+                                    for f in frames], None)}
+                for key, (imgs, pimgs) in variants.items():
+                    names, conf = _named(ex, ex.probabilities(imgs, q, pimgs))
+                    out[key + "pred"] += names
+                    if key + "conf" in out:
+                        out[key + "conf"] += list(conf)
+    finally:
+        ex.feature_cache_size = size_before
+        ex._features.clear()
     df = df.copy()
     for k, v in out.items():
         df[k] = v

@@ -27,7 +27,8 @@ from whydrive.vqa.encoders import SentenceEmbeddings, make_image_encoder
 from whydrive.vqa.models import ModelConfig, PaperVQA, StrongVQA
 
 CHECKPOINT_FORMAT = "whydrive.vqa"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: the previous frame is 0.1 s earlier (was 3 frames), `prev_offset` gone."""
 CHECKPOINT_FILE = "model.pt"
 
 

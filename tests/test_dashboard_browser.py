@@ -76,3 +76,15 @@ def test_page_shows_frames_answers_and_logs(server):
         expect(page.locator("#log tr", has_text="Why is the car doing this?").first
                ).to_be_visible(timeout=10_000)
         browser.close()
+
+
+def test_load_client_gets_answers_from_the_live_server(server):
+    """benchmarks/serve_load.py's client, briefly, against a real uvicorn server."""
+    import asyncio
+
+    from whydrive.serve.load import run_load
+
+    res = asyncio.run(run_load(server, clients=3, duration_s=2.0))
+    assert res["errors"] == 0, res["first_errors"]
+    assert res["requests"] >= 3
+    assert 0 < res["latency_ms_p50"] <= res["latency_ms_p95"] <= res["latency_ms_max"]

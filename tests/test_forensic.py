@@ -37,6 +37,22 @@ def test_chain_links_and_verifies(tmp_path):
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
+def test_batches_chain_like_single_records(tmp_path):
+    log = ForensicLog(tmp_path / "f.db")
+    log.append({"t_s": 1.0, "kind": "auto"})
+    batch = log.append_many([{"t_s": 2.0 + i, "kind": "question", "question": f"q{i}"}
+                             for i in range(4)])
+    log.append({"t_s": 9.0, "kind": "auto"})
+    with pytest.raises(ValueError, match="needs 't_s' and 'kind'"):
+        log.append_many([{"t_s": 10.0, "kind": "question"}, {"kind": "question"}])
+    log.close()
+    recs = forensic.show(tmp_path / "f.db")
+    assert [r["seq"] for r in recs] == [1, 2, 3, 4, 5, 6]  # the refused batch left nothing
+    assert [r["hash"] for r in recs[1:5]] == [r["hash"] for r in batch]
+    assert all(b["prev_hash"] == a["hash"] for a, b in itertools.pairwise(recs))
+    assert forensic.verify(tmp_path / "f.db")[0]
+
+
 @pytest.mark.parametrize("attack,where", [
     ("UPDATE records SET body = replace(body, '\"q2\"', '\"q7\"') WHERE seq = 3", "record 3"),
     ("DELETE FROM records WHERE seq = 2", "record 3"),

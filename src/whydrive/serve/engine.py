@@ -264,18 +264,22 @@ class Answerer:
                 for j in jobs:
                     j.future.set_exception(e)
                 continue
-            for j, f, p in zip(jobs, feats, probs, strict=True):
-                try:
-                    j.future.set_result(self._log(j, f, p))
-                except Exception as e:
+            try:
+                recs = self.log.append_many([self._record(j, f, p) for j, f, p in
+                                             zip(jobs, feats, probs, strict=True)])
+            except Exception as e:
+                for j in jobs:
                     j.future.set_exception(e)
+                continue
+            for j, rec in zip(jobs, recs, strict=True):
+                j.future.set_result(rec)
             st = self.stats
             st["batches"] += 1
             st["answers"] += len(jobs)
             st["head_s"] += t1 - t0
             st["log_s"] += time.perf_counter() - t1
 
-    def _log(self, job: _Job, feat: Encoded, p: np.ndarray) -> dict[str, Any]:
+    def _record(self, job: _Job, feat: Encoded, p: np.ndarray) -> dict[str, Any]:
         top = np.argsort(-p)[:5]
         top5 = [{"answer": self.ex.answers[i], "p": round(float(p[i]), 6)} for i in top]
         at = job.at or feat.snap
@@ -289,7 +293,7 @@ class Answerer:
                "answer_action": named.value if named else None,
                "agree": named is not None and named.value == state["action"],
                "checkpoint": self.ex.checkpoint_hash, "frame": feat.snap.frame_ref()}
-        return self.log.append(rec)
+        return rec
 
 
 class LiveDrive(threading.Thread):

@@ -7,10 +7,11 @@ JSON of its content plus that link. Editing any byte of a record changes its has
 deleting one breaks the chain (and the gap-free sequence numbers). `verify` walks the chain and
 names the first record that does not fit.
 
-Durability: the database runs in WAL mode and each record is committed in its own
-transaction, so a record `append` has returned survives the process being killed with
-SIGKILL the next instant (it is in the WAL file, which SQLite replays), and a record being
-written at that instant is either wholly there or wholly absent. The default
+Durability: the database runs in WAL mode and each record (or batch of records, from
+`append_many`) is committed in its own transaction, so a record `append` has returned
+survives the process being killed with SIGKILL the next instant (it is in the WAL file,
+which SQLite replays), and a record being written at that instant is either wholly there or
+wholly absent. The default
 synchronous=NORMAL does not fsync each commit, so an OS crash or power cut may lose the last
 commits (never corrupt the chain); synchronous="FULL" fsyncs every record, at ~1.5 ms each
 on an idle disk and ~8 ms on this shared one, which alone breaks the dashboard's 150 ms p95
@@ -94,8 +95,16 @@ class ForensicLog:
     def append(self, record: dict[str, Any]) -> dict[str, Any]:
         """Commit `record` (JSON-able; `t_s` and `kind` required) as the next link, in its
         own transaction, and return it with `seq`, `prev_hash` and `hash` added."""
-        if "t_s" not in record or "kind" not in record:
-            raise ValueError("a forensic record needs 't_s' and 'kind'")
+        return self.append_many([record])[0]
+
+    def append_many(self, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Commit `records` as the next links, in order, in one transaction: all of them or
+        none survive a kill. The dashboard answers questions in batches; one commit per
+        batch keeps the log off the answer's critical path."""
+        for record in records:
+            if "t_s" not in record or "kind" not in record:
+                raise ValueError("a forensic record needs 't_s' and 'kind'")
+        out = []
         with self._lock:
             c = self._conn
             c.execute("BEGIN IMMEDIATE")  # the write lock: no other writer between read/insert
@@ -103,17 +112,21 @@ class ForensicLog:
                 row = c.execute("SELECT seq, hash FROM records ORDER BY seq DESC LIMIT 1"
                                 ).fetchone()
                 seq, prev = (row[0] + 1, row[1]) if row else (1, GENESIS)
-                content = {k: v for k, v in record.items() if k not in ("prev_hash", "hash")}
-                content["seq"] = seq
-                body = canonical(content)
-                h = record_hash(prev, body)
-                c.execute("INSERT INTO records VALUES (?, ?, ?, ?, ?, ?)",
-                          (seq, float(content["t_s"]), str(content["kind"]), body, prev, h))
+                rows = []
+                for record in records:
+                    content = {k: v for k, v in record.items() if k not in ("prev_hash", "hash")}
+                    content["seq"] = seq
+                    body = canonical(content)
+                    h = record_hash(prev, body)
+                    rows.append((seq, float(content["t_s"]), str(content["kind"]), body, prev, h))
+                    out.append({**content, "prev_hash": prev, "hash": h})
+                    seq, prev = seq + 1, h
+                c.executemany("INSERT INTO records VALUES (?, ?, ?, ?, ?, ?)", rows)
                 c.execute("COMMIT")
             except BaseException:
                 c.execute("ROLLBACK")
                 raise
-        return {**content, "prev_hash": prev, "hash": h}
+        return out
 
     def head(self) -> str:
         """The newest record's hash (GENESIS when empty)."""

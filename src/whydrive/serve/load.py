@@ -10,29 +10,73 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
 
 from whydrive.serve.engine import SUGGESTED_QUESTIONS
 
 
-async def _client(c: httpx.AsyncClient, url: str, until: float, k: int,
-                  lat: list[float], errors: list[str]) -> None:
-    i = k
-    while time.monotonic() < until:
-        q = SUGGESTED_QUESTIONS[i % len(SUGGESTED_QUESTIONS)]
-        i += 1
-        t = time.perf_counter()
+class _Connection:
+    """One keep-alive HTTP/1.1 connection, written by hand on asyncio streams: the clients
+    share the server's 2 cores, and a general-purpose client library spent more of them per
+    request than the server's event loop did, which would be measured as answer latency."""
+
+    def __init__(self, url: str) -> None:
+        u = urlsplit(url)
+        self.host, self.port = u.hostname or "127.0.0.1", u.port or 80
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post_json(self, path: str, obj: dict, timeout: float) -> tuple[int, dict]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        body = json.dumps(obj).encode()
+        head = (f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n"
+                f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n")
         try:
-            r = await c.post(url + "/api/ask", json={"question": q})
-            if r.status_code != 200 or "top5" not in r.json():
-                errors.append(f"{r.status_code}: {r.text[:100]}")
+            self.writer.write(head.encode() + body)
+            await self.writer.drain()
+            return await asyncio.wait_for(self._response(), timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    async def _response(self) -> tuple[int, dict]:
+        head = (await self.reader.readuntil(b"\r\n\r\n")).decode("latin-1").split("\r\n")
+        status = int(head[0].split()[1])
+        headers = dict(h.split(":", 1) for h in head[1:] if ":" in h)
+        headers = {k.strip().lower(): v.strip() for k, v in headers.items()}
+        payload = await self.reader.readexactly(int(headers.get("content-length", "0")))
+        if headers.get("connection", "").lower() == "close":
+            self.close()
+        return status, json.loads(payload) if payload else {}
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+
+async def _client(url: str, until: float, k: int, lat: list[float], errors: list[str]) -> None:
+    conn = _Connection(url)
+    i = k
+    try:
+        while time.monotonic() < until:
+            q = SUGGESTED_QUESTIONS[i % len(SUGGESTED_QUESTIONS)]
+            i += 1
+            t = time.perf_counter()
+            try:
+                status, body = await conn.post_json("/api/ask", {"question": q}, 30.0)
+            except (OSError, ValueError, asyncio.IncompleteReadError, TimeoutError) as e:
+                errors.append(repr(e))
                 continue
-        except httpx.HTTPError as e:
-            errors.append(repr(e))
-            continue
-        lat.append((time.perf_counter() - t) * 1e3)
+            if status != 200 or "top5" not in body:
+                errors.append(f"{status}: {str(body)[:100]}")
+                continue
+            lat.append((time.perf_counter() - t) * 1e3)
+    finally:
+        conn.close()
 
 
 async def run_load(url: str = "http://127.0.0.1:8000", clients: int = 20,
@@ -40,15 +84,16 @@ async def run_load(url: str = "http://127.0.0.1:8000", clients: int = 20,
     """Run the load and return {clients, requests, errors, latency_ms_p50/p95/max}."""
     lat: list[float] = []
     errors: list[str] = []
-    limits = httpx.Limits(max_connections=clients)
-    async with httpx.AsyncClient(timeout=30.0, limits=limits) as c:
-        # One untimed question first: the server may still be loading its sentence encoder
-        # or encoding its first frame, which is start-up time, not answer latency.
-        (await c.post(url + "/api/ask", json={"question": SUGGESTED_QUESTIONS[0]},
-                      timeout=120.0)).raise_for_status()
-        until = time.monotonic() + duration_s
-        await asyncio.gather(*(_client(c, url, until, k, lat, errors)
-                               for k in range(clients)))
+    # One untimed question first: the server may still be loading its sentence encoder
+    # or encoding its first frame, which is start-up time, not answer latency.
+    first = _Connection(url)
+    status, body = await first.post_json("/api/ask", {"question": SUGGESTED_QUESTIONS[0]},
+                                         120.0)
+    first.close()
+    if status != 200:
+        raise RuntimeError(f"{url}/api/ask answered {status}: {str(body)[:200]}")
+    until = time.monotonic() + duration_s
+    await asyncio.gather(*(_client(url, until, k, lat, errors) for k in range(clients)))
     a = np.asarray(lat) if lat else np.asarray([float("nan")])
     return {"clients": clients, "requests": len(lat) + len(errors), "errors": len(errors),
             "latency_ms_p50": round(float(np.percentile(a, 50)), 1),

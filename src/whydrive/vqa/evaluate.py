@@ -115,6 +115,8 @@ def score(items: list[Item], probs: np.ndarray, answers: list[str]) -> dict:
         true_idx = [i for i, it in enumerate(items) if it.premise_true]
         res["false_premise_corrected"] = float(correct[false_idx].mean())
         res["true_premise_answered"] = float(correct[true_idx].mean()) if true_idx else None
+    res["per_town"] = {t: float(correct[[i for i, it in enumerate(items) if it.town == t]].mean())
+                       for t in sorted({it.town for it in items})}
     res["by_question_type"] = {t: float(correct[[i for i, it in enumerate(items)
                                                  if it.qtype == t]].mean())
                                for t in sorted({it.qtype for it in items})}
@@ -123,8 +125,10 @@ def score(items: list[Item], probs: np.ndarray, answers: list[str]) -> dict:
 
 def evaluate_vqa(model_dir: str | Path, data: str | Path, split: str = "test",
                  out: str | Path | None = None, baselines: bool = True,
-                 train_data: str | Path | None = None, progress: bool = True) -> dict:
-    """Score a checkpoint on a split, train and score its baselines, write the report."""
+                 train_data: str | Path | None = None, progress: bool = True,
+                 which_baselines: tuple[str, ...] = ("question_only", "image_only")) -> dict:
+    """Score a checkpoint on a split, train and score its baselines (`which_baselines`,
+    and the majority answer), write the report."""
     model, ckpt = load_checkpoint(model_dir)
     data = Path(data)
     items = read_split(data, split)
@@ -138,7 +142,7 @@ def evaluate_vqa(model_dir: str | Path, data: str | Path, split: str = "test",
         tcfg = from_dict(TrainConfig, ckpt["train_config"])
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
-        for which in ("question_only", "image_only"):
+        for which in which_baselines:
             # An image-only model has nothing but the image: swapping it would be noise.
             bt = replace(tcfg, image_swap=0.0) if which == "image_only" else tcfg
             b = train_vqa(tdata, "", baseline(mcfg, which), bt, progress=progress, save=False)
@@ -238,7 +242,8 @@ def write_report(out: Path, res: dict, items: list[Item], probs: np.ndarray,
     plt.close(fig)
     lines = [f"# VQA evaluation: `{res['model']}` model on split `{res['split']}`", "",
              f"Accuracy **{res['accuracy']:.3f}** ({res['correct']}/{res['n']}), 95% CI "
-             f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}], ECE {res['ece']:.3f}.", "",
+             f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}], ECE {res['ece']:.3f}. By town: "
+             + ", ".join(f"{t} {a:.3f}" for t, a in res.get("per_town", {}).items()) + ".", "",
              "## Table III layout", "", *_table_iii(res), ""]
     if "baselines" in res:
         lines += ["## Where the answers come from", "", "| model | accuracy |", "|---|---|",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -101,12 +102,66 @@ async def run_load(url: str = "http://127.0.0.1:8000", clients: int = 20,
             "latency_ms_max": round(float(a.max()), 1), "first_errors": errors[:3]}
 
 
+def _serve(model: str, agent: str, town: str, port: int, db: str):
+    """Start `whydrive serve` in its own process and wait until it shows a frame."""
+    import subprocess
+    import sys
+    import urllib.request
+
+    for suffix in ("", "-wal", "-shm"):
+        Path(db + suffix).unlink(missing_ok=True)
+    proc = subprocess.Popen([sys.executable, "-m", "whydrive.cli", "serve", "--agent", agent,
+                             "--model", model, "--town", town, "--port", str(port),
+                             "--db", db], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"whydrive serve exited: {proc.stderr.read().decode()[-500:]}")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=2) as r:
+                if "frame_id" in json.loads(r.read()):
+                    return proc
+        except OSError:
+            pass
+        time.sleep(1.0)
+    proc.kill()
+    raise RuntimeError("whydrive serve did not show a frame within 180 s")
+
+
 def main(argv: list[str] | None = None) -> None:
     import argparse
+    import statistics
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--url", default="http://127.0.0.1:8000")
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--serve", metavar="MODEL_DIR",
+                    help="start `whydrive serve` with this VQA checkpoint first (on --port), "
+                         "and verify its forensic log afterwards")
+    ap.add_argument("--agent", default="models/agent-town01")
+    ap.add_argument("--town", default="town02")
+    ap.add_argument("--port", type=int, default=8765)
+    ap.add_argument("--db", default="/tmp/whydrive-load.db")
     a = ap.parse_args(argv)
-    print(json.dumps(asyncio.run(run_load(a.url, a.clients, a.duration))))
+    proc = _serve(a.serve, a.agent, a.town, a.port, a.db) if a.serve else None
+    url = f"http://127.0.0.1:{a.port}" if proc else a.url
+    try:
+        runs = [asyncio.run(run_load(url, a.clients, a.duration)) for _ in range(a.repeats)]
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=30)
+    out = dict(runs[len(runs) // 2]) if len(runs) == 1 else {
+        "clients": a.clients, "requests": sum(r["requests"] for r in runs),
+        "errors": sum(r["errors"] for r in runs),
+        "latency_ms_p95": statistics.median(r["latency_ms_p95"] for r in runs),
+        "latency_ms_p50": statistics.median(r["latency_ms_p50"] for r in runs),
+        "runs": runs}
+    if proc is not None:
+        from whydrive.serve.forensic import verify
+
+        ok, msg = verify(a.db)
+        out["log_verified"], out["log_verify"] = ok, msg
+    print(json.dumps(out))

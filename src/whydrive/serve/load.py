@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
         if proc is not None:
             proc.terminate()
             proc.wait(timeout=30)
-    out = dict(runs[len(runs) // 2]) if len(runs) == 1 else {
+    out = dict(runs[0]) if len(runs) == 1 else {
         "clients": a.clients, "requests": sum(r["requests"] for r in runs),
         "errors": sum(r["errors"] for r in runs),
         "latency_ms_p95": statistics.median(r["latency_ms_p95"] for r in runs),

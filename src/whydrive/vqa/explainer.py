@@ -48,8 +48,9 @@ class Explainer:
     def _encode(self, frames: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         keys = [hashlib.blake2b(np.ascontiguousarray(f).data, digest_size=16,
                                 person=repr(f.shape).encode()[:16]).digest() for f in frames]
-        todo = [i for i, k in enumerate(keys) if k not in self._features]
-        todo = [i for n, i in enumerate(todo) if keys[i] not in {keys[j] for j in todo[:n]}]
+        # The first index of each distinct frame not yet cached.
+        todo = list({k: i for i, k in reversed(list(enumerate(keys)))
+                     if k not in self._features}.values())
         if todo:
             pooled, grid = self.encoder.encode([frames[i] for i in todo])
             for n, i in enumerate(todo):

@@ -194,3 +194,12 @@ def test_benchmark_reports_frames_per_second() -> None:
     out = benchmark_fps("town02", width=160, height=120, frames=20, runs=2)
     assert out["width"] == 160 and out["height"] == 120 and len(out["runs"]) == 2
     assert out["fps"] > 0 and out["triangles_drawn"] < out["triangles"]
+
+
+def test_nearest_visible_ground():
+    from whydrive.sensors.camera import nearest_ground_m
+
+    # 90 degrees across a 4:3 frame: the bottom row looks down atan(0.75); 1.5 m / 0.75.
+    assert nearest_ground_m() == pytest.approx(2.0)
+    assert nearest_ground_m(pitch_deg=-10.0) < 2.0
+    assert nearest_ground_m(pitch_deg=40.0) == math.inf

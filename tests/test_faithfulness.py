@@ -79,6 +79,25 @@ def test_sampled_frames_mark_segment_boundaries(drive):
     expected = [i in (0, 1, n - 2, n - 1) or any(c - 2 <= i <= c + 1 for c in changes)
                 for i in range(n)]
     assert list(df["boundary"]) == expected
+    # Distance to the nearest change: zero on a change's first frame, positive before it.
+    progress = list(t["progress_m"])
+    for i in changes:
+        assert df["change_m"].iloc[i] == pytest.approx(0.0)
+        assert df["change_m"].iloc[i - 1] == pytest.approx(progress[i] - progress[i - 1])
+    nearest = [min((progress[c] - progress[i] for c in changes), key=abs) for i in range(n)]
+    assert list(df["change_m"]) == pytest.approx(nearest)
+
+
+def test_agreement_by_distance_to_change():
+    S, L = "go_straight", "turn_left"
+    df = _frames([("a", S, False, S, S, S, S, S), ("a", S, True, L, L, S, S, S),
+                  ("b", L, True, L, S, S, S, S), ("b", L, False, L, S, S, S, S),
+                  ("b", L, False, S, S, S, S, S)])
+    df["change_m"] = [-20.0, 0.5, -0.5, -5.0, -2.0]
+    bins = {(b["from_m"], b["to_m"]): (b["frames"], b["agreement"])
+            for b in summarize(df)["agreement_by_change_m"]}
+    assert bins == {(-10.0, -3.0): (1, 1.0), (-3.0, -1.0): (1, 0.0), (-1.0, 0.0): (1, 1.0),
+                    (0.0, 3.0): (1, 0.0), (-math.inf, -10.0): (1, 1.0)}
 
 
 @needs_shared

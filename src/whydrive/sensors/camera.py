@@ -338,6 +338,15 @@ def render_route_frame(town: Town | str, seed: int, at_m: float, width: int = 64
         return cam.render(x, y, yaw)
 
 
+def nearest_ground_m(fov_deg: float = 90.0, width: int = 640, height: int = 480,
+                     mount_height_m: float = 1.5, pitch_deg: float = 0.0) -> float:
+    """How far ahead of the camera (on flat ground) the bottom image row looks: the road
+    nearer than this is out of view. Defaults are `Camera`'s."""
+    below = math.atan(math.tan(math.radians(fov_deg) / 2) * height / width) \
+        - math.radians(pitch_deg)
+    return mount_height_m / math.tan(below) if below > 0 else math.inf
+
+
 def benchmark_fps(town: Town | str = "town01", width: int = 640, height: int = 480,
                   frames: int = 300, runs: int = 5, appearance: Appearance | str | None = None
                   ) -> dict:

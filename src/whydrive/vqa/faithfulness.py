@@ -7,7 +7,10 @@ neutral why-question and the maneuver the answer names is compared with the driv
 - the mirror test: the horizontally mirrored frame must swap left and right in the answer;
 - controls: blank, noise and shuffled (another frame's) images, whose accuracy should fall
   to chance and whose confidence should drop;
-- temporal consistency: how often the answer flips inside one maneuver segment.
+- temporal consistency: how often the answer flips inside one maneuver segment;
+- agreement by distance (along the route) to the nearest maneuver change: the logged
+  maneuver is the lane under the car's centre, while the camera sees the road only from
+  `nearest_ground_m` ahead, so a frame a few metres before a bend already shows only bend.
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ import pandas as pd
 from whydrive.dataset.build import prev_offset_frames
 from whydrive.dataset.protocols import maneuver_of_answer
 from whydrive.drivelog.reader import DriveLog
+from whydrive.sensors.camera import nearest_ground_m
 from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.explainer import Explainer
 from whydrive.world.maneuver import MANEUVERS, Maneuver
 
 WHY = "Why is the car doing this?"
+CHANGE_BINS_M = (-np.inf, -10.0, -3.0, -1.0, 0.0, 3.0, 10.0, np.inf)
+"""Edges of the distance-to-change bins (m; positive: the change is still ahead)."""
 
 
 def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarray]:
@@ -39,8 +45,10 @@ def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarr
 
 
 def sample_frames(drives: list[str | Path], every: int) -> pd.DataFrame:
-    """Every k-th frame of every episode, with its logged maneuver, segment and whether it
-    lies at a segment boundary (the first or last two frames of a maneuver)."""
+    """Every k-th frame of every episode, with its logged maneuver, segment, whether it
+    lies at a segment boundary (the first or last two frames of a maneuver) and `change_m`,
+    the distance along the route to the nearest maneuver change (positive when it is still
+    ahead; NaN in an episode of one maneuver)."""
     rows = []
     for d in drives:
         log = DriveLog(d)
@@ -50,6 +58,8 @@ def sample_frames(drives: list[str | Path], every: int) -> pd.DataFrame:
             seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
             first = seg != seg.shift()
             last = seg != seg.shift(-1)
+            progress = t["progress_m"].to_numpy()
+            changes = progress[np.nonzero(first.to_numpy()[1:])[0] + 1]
             for i in range(0, len(t), every):
                 rows.append({"drive": str(d), "episode": rec["episode"],
                              "frame": int(t["frame"][i]),
@@ -58,11 +68,16 @@ def sample_frames(drives: list[str | Path], every: int) -> pd.DataFrame:
                              "boundary": bool(first[i] or last[i] or
                                               (i >= 1 and first[i - 1]) or
                                               (i + 1 < len(t) and last[i + 1])),
+                             "change_m": float(_nearest(changes - progress[i])),
                              "image": str(log.root / t["image"][i]),
                              "prev": str(log.root / t["image"][max(0, i - back)])})
     if not rows:
         raise ValueError(f"{', '.join(map(str, drives))}: no frames to explain")
     return pd.DataFrame(rows)
+
+
+def _nearest(d: np.ndarray) -> float:
+    return float(d[np.argmin(np.abs(d))]) if len(d) else float("nan")
 
 
 def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int = 0,
@@ -141,6 +156,12 @@ def summarize(df: pd.DataFrame) -> dict:
         flips += sum(a != b for a, b in itertools.pairwise(p))
     truth = df["maneuver"]
     cats = sorted(set(truth))
+    by_change = []
+    if "change_m" in df:
+        bins = pd.cut(df["change_m"], CHANGE_BINS_M, right=False)
+        for interval, g in df.groupby(bins, observed=True):
+            by_change.append({"from_m": float(interval.left), "to_m": float(interval.right),
+                              "frames": len(g), "agreement": float(g["agree"].mean())})
     return {
         "frames": len(df),
         "agreement": float(df["agree"].mean()),
@@ -165,6 +186,8 @@ def summarize(df: pd.DataFrame) -> dict:
         "noise_confidence": float(np.mean(df["noise_conf"])),
         "shuffled_confidence": float(np.mean(df["shuf_conf"])),
         "flip_rate": flips / pairs if pairs else 0.0,
+        "agreement_by_change_m": by_change,
+        "nearest_ground_m": nearest_ground_m(),
     }
 
 
@@ -210,6 +233,23 @@ def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataF
               "counts mirrored frames whose answer is the original answer with left and right "
               "swapped. Flip rate: answers that change between consecutive explained frames "
               "of one maneuver segment."]
+    first = results[names[0]][0]
+    if first.get("agreement_by_change_m"):
+        lines += ["", "### Agreement by distance to the nearest maneuver change", "",
+                  "Distance along the route from the car's centre, where the logged maneuver "
+                  "is taken, to the nearest change of maneuver; positive while the change is "
+                  f"still ahead. The camera sees the road from {first['nearest_ground_m']:.1f}"
+                  " m ahead, so just before a change the view already shows mostly the next "
+                  "maneuver's road.", "",
+                  "| distance (m) | " + " | ".join(f"{n} (frames, agreement)" for n in names)
+                  + " |", "|---|" + "---|" * len(names)]
+        rows: dict[tuple, list[str]] = {}
+        for i, n in enumerate(names):
+            for b in results[n][0]["agreement_by_change_m"]:
+                cell = rows.setdefault((b["from_m"], b["to_m"]), [""] * len(names))
+                cell[i] = f"{b['frames']}, {b['agreement']:.3f}"
+        for (lo, hi), cells in sorted(rows.items()):
+            lines.append(f"| [{lo:g}, {hi:g}) | " + " | ".join(cells) + " |")
     for n in names:
         res, df = results[n]
         fig, ax = plt.subplots(figsize=(12, 2.2))

@@ -61,6 +61,37 @@ def test_checkpoint_explains_itself_and_answers(small_vqa_ad, tmp_path):
 
 
 @needs_shared
+def test_members_answer_with_their_mean_probabilities(small_vqa_ad, tmp_path):
+    from whydrive.vqa.train import Ensemble, model_from_checkpoint
+
+    data = small_vqa_ad / "neutral"
+    single = train_vqa(data, "", config_for("strong"), TrainConfig(epochs=2), progress=False,
+                       save=False)
+    ck = train_vqa(data, tmp_path / "e", config_for("strong"), TrainConfig(epochs=2, members=2),
+                   progress=False)
+    model, loaded = load_checkpoint(tmp_path / "e")
+    assert isinstance(model, Ensemble) and len(model.members) == 2
+    assert loaded["members"] == 2 and len(loaded["history"]) == 2
+    # The first member is the single model of the same seed; the second differs.
+    one = model_from_checkpoint(single)
+    ex = Explainer(tmp_path / "e")
+    frames = [load_rgb(p) for p in sorted((data / "images").rglob("*.jpg"))[:3]]
+    qs = ["Why is the car doing this?"] * 3
+    pooled, grid = ex._encode(frames)
+    batch = ex.inputs(pooled, grid, grid, qs)
+    with torch.no_grad():
+        p_single = torch.softmax(one(batch), 1)
+        p0, p1 = (torch.softmax(m(batch), 1) for m in model.members)
+        p_ens = torch.softmax(model(batch) / 1.0, 1)
+    assert torch.allclose(p0, p_single, atol=1e-5)
+    assert not torch.allclose(p0, p1, atol=1e-3)
+    assert torch.allclose(p_ens, (p0 + p1) / 2, atol=1e-5)
+    probs = ex.probabilities(frames, qs, frames)
+    expected = torch.softmax(torch.log((p0 + p1) / 2) / ck["temperature"], 1).numpy()
+    assert np.allclose(probs, expected, atol=1e-5)
+
+
+@needs_shared
 def test_checkpoint_from_other_code_is_refused(small_vqa_ad, tmp_path):
     ck = train_vqa(small_vqa_ad / "paper", tmp_path / "m", config_for("paper"),
                    TrainConfig(epochs=1), progress=False)

@@ -261,7 +261,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               image_swap: float = typer.Option(
                   None, "--image-swap", help="share of training questions paired with another "
                   "frame's image; default 0.5 for the paper protocol (its questions fix the "
-                  "answer), else 0")) -> None:
+                  "answer), else 0"),
+              members: int = typer.Option(1, "--members", help="answer heads trained from "
+                                          "successive seeds, answering with their mean "
+                                          "probabilities (shared image features)")) -> None:
     """Train a VQA model on a dataset split (validation: whole segments; early stopping)."""
     _torch_setup()
     from whydrive.vqa.train import TrainConfig, config_for, default_image_swap, train_vqa
@@ -274,15 +277,18 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         kw["input_hw"] = (224, 224)
     try:
         ckpt = train_vqa(data, out, config_for(model, **kw),
-                         TrainConfig(split=split, seed=seed, epochs=epochs,
+                         TrainConfig(split=split, seed=seed, epochs=epochs, members=members,
                                      image_swap=default_image_swap(data) if image_swap is None
                                      else image_swap))
     except ValueError as e:
         _fail(str(e))
-    best = ckpt["history"][ckpt["best_epoch"]]
-    typer.echo(json.dumps({"out": str(out), "best_epoch": ckpt["best_epoch"],
-                           "val_accuracy": best.get("val_accuracy"),
-                           "temperature": ckpt["temperature"]}))
+    hist, epoch = ckpt["history"], ckpt["best_epoch"]
+    if ckpt["members"] == 1:
+        hist, epoch = [hist], [epoch]
+    val = [h[e].get("val_accuracy") for h, e in zip(hist, epoch, strict=True)]
+    typer.echo(json.dumps({"out": str(out), "best_epoch": epoch if ckpt["members"] > 1
+                           else epoch[0], "val_accuracy": val if ckpt["members"] > 1
+                           else val[0], "temperature": ckpt["temperature"]}))
 
 
 @vqa_app.command("evaluate")

@@ -131,8 +131,7 @@ class Answerer:
                                           daemon=True),
                          threading.Thread(target=self._encode_loop, name="vqa-encode",
                                           daemon=True)]
-        cfg = explainer.config
-        self.need_prev = cfg.kind == "strong" and cfg.use_prev_frame
+        self.need_prev = self.ex.needs_prev
         self.stats = {"batches": 0, "answers": 0, "head_s": 0.0, "log_s": 0.0, "encodes": 0,
                       "encode_s": 0.0}
         """Running totals, shown by /api/state, to see where an answer's time goes."""
@@ -213,20 +212,11 @@ class Answerer:
         self._jobs.put(job)
         return job.future
 
-    @torch.no_grad()
     def probabilities(self, feats: list[Encoded], questions: list[str]) -> np.ndarray:
-        """Explainer.probabilities from precomputed features: the same batch, the same
-        model call, the same temperature."""
-        ex = self.ex
-        batch: dict[str, torch.Tensor] = {"pooled": torch.cat([f.pooled for f in feats]),
-                                          "grid": torch.cat([f.grid for f in feats])}
-        if self.need_prev:
-            batch["prev_grid"] = torch.cat([f.prev_grid for f in feats])
-        batch["tokens"], batch["lengths"] = ex.vocab.batch(questions)
-        if ex.sentences is not None:
-            batch["qvec"] = ex.sentences(questions)
-        logits = ex.model(batch) / ex.temperature
-        return torch.softmax(logits, dim=1).numpy()
+        """Explainer.probabilities from precomputed features."""
+        return self.ex.from_features(
+            torch.cat([f.pooled for f in feats]), torch.cat([f.grid for f in feats]),
+            torch.cat([f.prev_grid for f in feats]) if self.need_prev else None, questions)
 
     def _answer_loop(self) -> None:
         if self.ex.sentences is not None:  # load MiniLM now, not on the first passenger's time

@@ -40,8 +40,8 @@ class Explainer:
         self.sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
-        # A live stream asks about frame t with frame t-3 as the previous one: keeping the
-        # last few frames' features means each frame goes through the CNN once.
+        # A live stream asks about frame t with a frame 0.1 s earlier as the previous one:
+        # keeping the last few frames' features means each frame goes through the CNN once.
         self._features: OrderedDict[bytes, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
         self.feature_cache_size = 16
 
@@ -66,24 +66,39 @@ class Explainer:
         """Words the paper model has never seen (the strong model's encoder knows them)."""
         return self.vocab.unknown_words(question) if self.config.kind == "paper" else []
 
-    @torch.no_grad()
-    def probabilities(self, frames: list[np.ndarray], questions: list[str],
-                      prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
-        """(N, n_answers) calibrated probabilities."""
-        cfg = self.config
-        if prev_frames is None:
-            prev_frames = frames
-        need_prev = cfg.kind == "strong" and cfg.use_prev_frame
-        pooled, grid = self._encode(list(frames) + (list(prev_frames) if need_prev else []))
-        n = len(frames)
-        batch = {"pooled": pooled[:n], "grid": grid[:n]}
-        if need_prev:
-            batch["prev_grid"] = grid[n:]
+    def inputs(self, pooled: torch.Tensor, grid: torch.Tensor, prev_grid: torch.Tensor | None,
+               questions: list[str]) -> dict:
+        """The model's batch from image features (`prev_grid` only for a model that uses
+        the previous frame)."""
+        batch = {"pooled": pooled, "grid": grid}
+        if prev_grid is not None:
+            batch["prev_grid"] = prev_grid
         batch["tokens"], batch["lengths"] = self.vocab.batch(questions)
         if self.sentences is not None:
             batch["qvec"] = self.sentences(questions)
-        logits = self.model(batch) / self.temperature
+        return batch
+
+    @property
+    def needs_prev(self) -> bool:
+        return self.config.kind == "strong" and self.config.use_prev_frame
+
+    @torch.no_grad()
+    def from_features(self, pooled: torch.Tensor, grid: torch.Tensor,
+                      prev_grid: torch.Tensor | None, questions: list[str]) -> np.ndarray:
+        """(N, n_answers) calibrated probabilities from image features."""
+        logits = self.model(self.inputs(pooled, grid, prev_grid, questions)) / self.temperature
         return torch.softmax(logits, dim=1).numpy()
+
+    def probabilities(self, frames: list[np.ndarray], questions: list[str],
+                      prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
+        """(N, n_answers) calibrated probabilities."""
+        if prev_frames is None:
+            prev_frames = frames
+        pooled, grid = self._encode(list(frames) + (list(prev_frames) if self.needs_prev
+                                                    else []))
+        n = len(frames)
+        return self.from_features(pooled[:n], grid[:n], grid[n:] if self.needs_prev else None,
+                                  questions)
 
     def explain(self, frame: np.ndarray, question: str, prev_frame: np.ndarray | None = None,
                 k: int = 5) -> list[Answer]:

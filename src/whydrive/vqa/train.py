@@ -53,7 +53,25 @@ class TrainConfig:
     a shortcut the LSTM never has to beat: 250 town01 frames are learnt in a few epochs and
     unseen town02 frames then sway the answer (72/100 without swapping). Swapping makes the
     model learn the question. Leave it at 0 where answers depend on the image."""
+    members: int = 1
+    """Answer heads trained alike from seeds `seed`, `seed + 1`, ...; the model answers with
+    their mean probabilities. They share the frozen image features, so each extra member
+    costs one more training run but next to nothing per answer."""
     seed: int = 0
+
+
+class Ensemble(nn.Module):
+    """Members of one architecture; the output is the log of their mean probabilities, so a
+    caller's `softmax(model(batch) / T)` is the (temperature-scaled) averaged answer."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.cfg = members[0].cfg
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        p = torch.stack([torch.softmax(m(batch), dim=1) for m in self.members]).mean(0)
+        return torch.log(p.clamp_min(1e-12))
 
 
 def paper_config(**kw) -> ModelConfig:
@@ -186,34 +204,16 @@ def _swap_images(batch: dict, share: float) -> None:
                                      batch[key][other], batch[key])
 
 
-def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig,
-              progress: bool = True, save: bool = True) -> dict:
-    """Train one model; returns the checkpoint dict (also saved to `out/model.pt`)."""
-    torch.manual_seed(tcfg.seed)
-    random.seed(tcfg.seed)
-    np.random.seed(tcfg.seed)
-    data, out = Path(data), Path(out)
-    items = read_split(data, tcfg.split)
-    answers = json.loads((data / "answers.json").read_text())
-    vocab = Vocabulary.from_questions([i.question for i in items])
-    encoder = make_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights)
-    cache = FeatureCache(data, encoder)
-    mirror = mcfg.kind == "strong" and mcfg.mirror_augment
-    train_items, val_items = split_segments(items, tcfg.val_fraction, tcfg.seed)
-    train_ex, val_ex = examples(train_items, mirror), examples(val_items, False)
-    need = {e.image for e in train_ex + val_ex}
-    if mcfg.kind == "strong" and mcfg.use_prev_frame:
-        need |= {e.prev for e in train_ex + val_ex}
-    cache.ensure(sorted(need), progress=progress)
-    grid_hw = tuple(cache.grid.shape[2:])
-    sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
-    batcher = Batcher(mcfg, cache, vocab, answers, sentences)
-    model = build_model(mcfg, encoder.channels, grid_hw, vocab, len(answers))
+def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],
+         tcfg: TrainConfig, seed: int, desc: str, progress: bool
+         ) -> tuple[nn.Module, list[dict], int]:
+    """Train one model in place; returns it (at its best validation epoch), its history and
+    that epoch."""
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    rng = random.Random(tcfg.seed)
+    rng = random.Random(seed)
     best = {"val_loss": float("inf"), "epoch": -1, "state": None}
     history = []
-    bar = tqdm(range(tcfg.epochs), desc=f"train {mcfg.kind}", disable=not progress)
+    bar = tqdm(range(tcfg.epochs), desc=desc, disable=not progress)
     for epoch in bar:
         model.train()
         order: list[int] = []
@@ -250,13 +250,56 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         elif epoch - best["epoch"] >= tcfg.patience:
             break
     model.load_state_dict(best["state"])
+    return model, history, best["epoch"]
+
+
+def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig,
+              progress: bool = True, save: bool = True) -> dict:
+    """Train one model (or `tcfg.members` of them, answering together); returns the
+    checkpoint dict (also saved to `out/model.pt`). With several members `history` and
+    `best_epoch` are lists, one entry per member."""
+    torch.manual_seed(tcfg.seed)
+    random.seed(tcfg.seed)
+    np.random.seed(tcfg.seed)
+    data, out = Path(data), Path(out)
+    items = read_split(data, tcfg.split)
+    answers = json.loads((data / "answers.json").read_text())
+    vocab = Vocabulary.from_questions([i.question for i in items])
+    encoder = make_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights)
+    cache = FeatureCache(data, encoder)
+    mirror = mcfg.kind == "strong" and mcfg.mirror_augment
+    train_items, val_items = split_segments(items, tcfg.val_fraction, tcfg.seed)
+    train_ex, val_ex = examples(train_items, mirror), examples(val_items, False)
+    need = {e.image for e in train_ex + val_ex}
+    if mcfg.kind == "strong" and mcfg.use_prev_frame:
+        need |= {e.prev for e in train_ex + val_ex}
+    cache.ensure(sorted(need), progress=progress)
+    grid_hw = tuple(cache.grid.shape[2:])
+    sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
+    batcher = Batcher(mcfg, cache, vocab, answers, sentences)
+    if tcfg.members < 1:
+        raise ValueError(f"members is {tcfg.members}, expected at least 1")
+    fitted = []
+    for k in range(tcfg.members):
+        if k:
+            torch.manual_seed(tcfg.seed + k)
+        model = build_model(mcfg, encoder.channels, grid_hw, vocab, len(answers))
+        desc = f"train {mcfg.kind}" + (f" {k + 1}/{tcfg.members}" if tcfg.members > 1 else "")
+        fitted.append(_fit(model, batcher, train_ex, val_ex, tcfg, tcfg.seed + k, desc,
+                           progress))
+    if tcfg.members == 1:
+        model, history, best_epoch = fitted[0]
+    else:
+        model = Ensemble([f[0] for f in fitted])
+        history, best_epoch = [f[1] for f in fitted], [f[2] for f in fitted]
     temperature = fit_temperature(*_logits(model, batcher, val_ex)) if val_ex else 1.0
     ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model_config": to_dict(mcfg), "train_config": to_dict(tcfg),
             "seed": tcfg.seed, "vocab": vocab.tokens, "answers": answers,
             "image_channels": encoder.channels, "grid_hw": list(grid_hw),
             "temperature": temperature, "state_dict": model.state_dict(),
-            "history": history, "best_epoch": best["epoch"], "dataset": str(data),
+            "history": history, "best_epoch": best_epoch, "members": tcfg.members,
+            "dataset": str(data),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)
@@ -265,7 +308,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         os.replace(tmp, out / CHECKPOINT_FILE)
         (out / "config.json").write_text(json.dumps(
             {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "seed",
-                                  "temperature", "best_epoch", "dataset", "history")},
+                                  "temperature", "best_epoch", "members", "dataset",
+                                  "history")},
             indent=1))
     return ckpt
 
@@ -290,8 +334,9 @@ def model_from_checkpoint(ckpt: dict, where: str = "checkpoint") -> nn.Module:
     vocab = Vocabulary([])
     vocab.tokens = list(ckpt["vocab"])
     vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
-    model = build_model(mcfg, ckpt["image_channels"], tuple(ckpt["grid_hw"]), vocab,
-                        len(ckpt["answers"]))
+    members = [build_model(mcfg, ckpt["image_channels"], tuple(ckpt["grid_hw"]), vocab,
+                           len(ckpt["answers"])) for _ in range(int(ckpt.get("members", 1)))]
+    model = members[0] if len(members) == 1 else Ensemble(members)
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as e:

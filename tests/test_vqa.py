@@ -178,3 +178,21 @@ def test_crossval_folds_hold_out_whole_segments(tmp_path):
     assert len(tested) == len(set(tested)) == 30
     with pytest.raises(ValueError, match="fewer than the 6 folds"):
         fold_splits(tmp_path, "all", 6)
+
+
+def test_crop_top_cuts_the_sky_before_resizing():
+    from whydrive.vqa.encoders import make_image_encoder
+
+    frame = np.zeros((480, 640, 3), dtype=np.uint8)
+    frame[:192] = 255  # "sky": the top 40 %
+    full = make_image_encoder("efficientnet-lite2", (96, 128))
+    road = make_image_encoder("efficientnet-lite2", (96, 224), crop_top=0.4)
+    assert road.cache_name != full.cache_name
+    x_full, x_road = full.preprocess([frame]), road.preprocess([frame])
+    assert x_road.shape[-2:] == (96, 224)
+    black = full.preprocess([np.zeros_like(frame)])[0, :, 0, 0]
+    # Nothing of the cut rows is left; the uncut input still shows them.
+    assert torch.allclose(x_road[0], black.view(3, 1, 1).expand_as(x_road[0]))
+    assert not torch.allclose(x_full[0, :, 0, 0], black)
+    with pytest.raises(ValueError, match="crop_top"):
+        make_image_encoder("efficientnet-lite2", (96, 128), crop_top=1.0)

@@ -105,8 +105,7 @@ class FeatureCache:
     def __init__(self, root: str | Path, encoder: ImageEncoder) -> None:
         self.root = Path(root)
         self.encoder = encoder
-        h, w = encoder.input_hw
-        self.dir = self.root / "features" / f"{encoder.name}-{h}x{w}"
+        self.dir = self.root / "features" / encoder.cache_name
         self.keys: list[str] = []
         self.pooled = torch.zeros(0, encoder.channels)
         self.grid: torch.Tensor | None = None

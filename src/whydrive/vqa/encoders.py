@@ -38,11 +38,21 @@ class ImageEncoder(nn.Module):
     name: str
     channels: int
     input_hw: tuple[int, int]
+    crop_top: float = 0.0
+    """Share of the frame's height cut off the top before resizing (sky and tree tops)."""
+
+    @property
+    def cache_name(self) -> str:
+        """Names the features this encoder computes (the feature cache's folder)."""
+        h, w = self.input_hw
+        return f"{self.name}-{h}x{w}" + (f"-top{self.crop_top:g}" if self.crop_top else "")
 
     def preprocess(self, frames: list[np.ndarray]) -> torch.Tensor:
         h, w = self.input_hw
         out = np.empty((len(frames), h, w, 3), dtype=np.float32)
         for i, f in enumerate(frames):
+            if self.crop_top:
+                f = np.ascontiguousarray(f[int(round(self.crop_top * f.shape[0])):])
             if f.shape[:2] != (h, w):
                 f = np.asarray(Image.fromarray(f).resize((w, h), Image.BILINEAR))
             out[i] = f
@@ -152,14 +162,19 @@ class VGG19Encoder(ImageEncoder):
         return self.classifier(torch.flatten(g, 1)), g
 
 
-def make_image_encoder(name: str, input_hw: tuple[int, int], weights: str | None = None
-                       ) -> ImageEncoder:
+def make_image_encoder(name: str, input_hw: tuple[int, int], weights: str | None = None,
+                       crop_top: float = 0.0) -> ImageEncoder:
+    if not 0.0 <= crop_top < 1.0:
+        raise ValueError(f"crop_top is {crop_top}, expected a share in [0, 1)")
     if name in ("efficientnet-lite2", "efficientnet-lite0"):
-        return EfficientNetLiteEncoder(name.split("-")[1], input_hw)
-    if name == "vgg19":
-        return VGG19Encoder(weights, input_hw)
-    raise ValueError(f"image encoder is {name!r}, expected efficientnet-lite2, "
-                     f"efficientnet-lite0 or vgg19")
+        enc: ImageEncoder = EfficientNetLiteEncoder(name.split("-")[1], input_hw)
+    elif name == "vgg19":
+        enc = VGG19Encoder(weights, input_hw)
+    else:
+        raise ValueError(f"image encoder is {name!r}, expected efficientnet-lite2, "
+                         f"efficientnet-lite0 or vgg19")
+    enc.crop_top = float(crop_top)
+    return enc
 
 
 class LSTMQuestionEncoder(nn.Module):

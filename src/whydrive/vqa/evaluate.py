@@ -71,7 +71,8 @@ def predict(model, ckpt: dict, data: Path, items: list[Item], progress: bool = T
     vocab = Vocabulary([])
     vocab.tokens = list(ckpt["vocab"])
     vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
-    encoder = make_image_encoder(cfg.image_encoder, tuple(cfg.input_hw), cfg.vgg_weights)
+    encoder = make_image_encoder(cfg.image_encoder, tuple(cfg.input_hw), cfg.vgg_weights,
+                                 cfg.crop_top)
     cache = FeatureCache(data, encoder)
     exs = examples(items, False)
     need = {e.image for e in exs} | ({e.prev for e in exs} if cfg.kind == "strong"

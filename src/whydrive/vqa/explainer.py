@@ -36,7 +36,8 @@ class Explainer:
         self.vocab.tokens = list(ckpt["vocab"])
         self.vocab.index = {t: i for i, t in enumerate(self.vocab.tokens)}
         cfg = self.config
-        self.encoder = make_image_encoder(cfg.image_encoder, tuple(cfg.input_hw), cfg.vgg_weights)
+        self.encoder = make_image_encoder(cfg.image_encoder, tuple(cfg.input_hw), cfg.vgg_weights,
+                                          cfg.crop_top)
         self.sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()

@@ -32,6 +32,9 @@ class ModelConfig:
     image_encoder: str = "efficientnet-lite2"
     input_hw: tuple[int, int] = (192, 256)
     """Frames are resized to this (height, width) before the image encoder."""
+    crop_top: float = 0.0
+    """Share of the frame's height cut off the top first. Above the horizon (the middle row
+    of a level camera) there is no road; cutting it gives the road more grid cells."""
     vgg_weights: str | None = None
     use_image: bool = True
     use_question: bool = True

@@ -265,7 +265,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     items = read_split(data, tcfg.split)
     answers = json.loads((data / "answers.json").read_text())
     vocab = Vocabulary.from_questions([i.question for i in items])
-    encoder = make_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights)
+    encoder = make_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights,
+                                 mcfg.crop_top)
     cache = FeatureCache(data, encoder)
     mirror = mcfg.kind == "strong" and mcfg.mirror_augment
     train_items, val_items = split_segments(items, tcfg.val_fraction, tcfg.seed)

@@ -116,3 +116,20 @@ def test_boundary_extra_adds_training_frames_near_maneuver_ends(drives, tmp_path
     cats = pd.Series([r["Category"] for r in rows(tmp_path / "b" / "train.csv")
                       if r["Path"] in b - a])
     assert set(cats.value_counts() // 3) == {16}
+
+
+def test_previous_frame_offset_is_time_and_recorded(drives, tmp_path):
+    srcs = [drives["town01"], drives["town02"]]
+    fps = DriveLog(drives["town01"]).fps
+    for offset in (0.1, 0.3):
+        out = tmp_path / f"o{offset}"
+        build_dataset(srcs, out, BuildConfig(protocol="neutral", size="100",
+                                             prev_offset_s=offset))
+        info = json.loads((out / "meta" / "info.json").read_text())
+        assert info["prev_offset_s"] == offset
+        back = round(offset * fps)
+        for r in rows(out / "train.csv"):
+            f = int(re.match(r".*_(\d+)\.jpg", r["Path"]).group(1))
+            p = int(re.match(r".*_(\d+)\.jpg", r["PrevPath"]).group(1))
+            assert p == max(0, f - back)
+            assert (out / r["PrevPath"]).exists()

@@ -58,6 +58,10 @@ def test_checkpoint_explains_itself_and_answers(small_vqa_ad, tmp_path):
     ps = [a.p for a in top]
     assert ps == sorted(ps, reverse=True) and 0.0 < sum(ps) <= 1.0 + 1e-6
     assert len(ex.checkpoint_hash) == 64
+    # An imported dataset does not say how far back its previous frames are: the default.
+    from whydrive.dataset.build import PREV_OFFSET_S
+
+    assert loaded["prev_offset_s"] is None and ex.prev_offset_s == PREV_OFFSET_S
 
 
 @needs_shared

@@ -205,13 +205,17 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                   seed: int = typer.Option(0, "--seed"),
                   boundary_extra: float = typer.Option(
                       0.0, "--boundary-extra", help="extra training frames from the last "
-                      "0.5 s of maneuvers, as a share of each category's (e.g. 0.4)")) -> None:
+                      "0.5 s of maneuvers, as a share of each category's (e.g. 0.4)"),
+                  prev_offset: float = typer.Option(
+                      None, "--prev-offset", help="seconds back to the previous frame kept "
+                      "beside each sample (default 0.1)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
 
     try:
+        kw = {} if prev_offset is None else {"prev_offset_s": prev_offset}
         card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size, seed=seed,
-                                                      boundary_extra=boundary_extra))
+                                                      boundary_extra=boundary_extra, **kw))
     except ValueError as e:
         _fail(str(e))
     typer.echo(json.dumps({"out": str(out), **card}))
@@ -262,6 +266,11 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                   None, "--image-swap", help="share of training questions paired with another "
                   "frame's image; default 0.5 for the paper protocol (its questions fix the "
                   "answer), else 0"),
+              lr: float = typer.Option(None, "--lr", help="Adam learning rate (default 1e-3)"),
+              crop_top: float = typer.Option(None, "--crop-top", help="share of the frame's "
+                                             "height cut off the top before the encoder"),
+              input_hw: str = typer.Option(None, "--input-hw", help="encoder input HxW, e.g. "
+                                           "192x448"),
               members: int = typer.Option(1, "--members", help="answer heads trained from "
                                           "successive seeds, answering with their mean "
                                           "probabilities (shared image features)")) -> None:
@@ -269,7 +278,14 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     _torch_setup()
     from whydrive.vqa.train import TrainConfig, config_for, default_image_swap, train_vqa
 
-    kw = {}
+    kw: dict = {}
+    if crop_top is not None:
+        kw["crop_top"] = crop_top
+    if input_hw:
+        parts = input_hw.lower().split("x")
+        if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+            _fail(f"--input-hw is {input_hw!r}, expected HxW such as 192x448")
+        kw["input_hw"] = (int(parts[0]), int(parts[1]))
     if image_encoder:
         kw["image_encoder"] = image_encoder
     if vgg_weights:
@@ -278,6 +294,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     try:
         ckpt = train_vqa(data, out, config_for(model, **kw),
                          TrainConfig(split=split, seed=seed, epochs=epochs, members=members,
+                                     **({} if lr is None else {"lr": lr}),
                                      image_swap=default_image_swap(data) if image_swap is None
                                      else image_swap))
     except ValueError as e:

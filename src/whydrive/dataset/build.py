@@ -30,13 +30,13 @@ PAPER_TRAIN_SEGMENTS = 5
 PAPER_SEGMENT_FRAMES = 10
 PAPER_TEST_PER_CATEGORY = 20
 PREV_OFFSET_S = 0.1
-"""The previous frame kept beside each sample is this much earlier (3 frames at the
-paper's 30 frames/s), whatever the drive's frame rate: the motion between the two is what
-the strong model reads the yaw rate from."""
+"""Default of `BuildConfig.prev_offset_s`, and what a model whose dataset does not say
+(the imported VQA-AD frames) is given live."""
 
 
-def prev_offset_frames(fps: float) -> int:
-    return max(1, round(PREV_OFFSET_S * fps))
+def prev_offset_frames(fps: float, offset_s: float = PREV_OFFSET_S) -> int:
+    """Frames back to the previous frame at `fps` (at least one)."""
+    return max(1, round(offset_s * fps))
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,10 @@ class BuildConfig:
     They are drawn after every other frame, so the rest of the dataset is unchanged; test
     splits never get them."""
     boundary_zone_s: float = 0.5
+    prev_offset_s: float = PREV_OFFSET_S
+    """The previous frame kept beside each sample is this much earlier, whatever the drive's
+    frame rate. The strong model reads the car's motion from the two frames; a model trained
+    on a dataset is given the same offset live (the checkpoint records it)."""
 
 
 def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
@@ -254,13 +258,13 @@ def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -
         for r in rows.itertuples():
             m = Maneuver(r.maneuver)
             image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
-            prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive]))
+            prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive], cfg.prev_offset_s))
             prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
             s = Sample(split, Path(r.source), image, r.town, m.value, r.segment, key,
                        Path(source_of[(r.drive, r.episode, prev)]), prev_image)
             samples.append((s, questions_for(cfg.protocol, m, key, paraphrase)))
             key += 1
     info = {"protocol": cfg.protocol, "seed": cfg.seed, "size": cfg.size,
-            "config": to_dict(cfg), "sources": sources,
+            "prev_offset_s": cfg.prev_offset_s, "config": to_dict(cfg), "sources": sources,
             "label_source": "drive log ground truth (info['maneuver'])"}
     return write_dataset(Path(out), samples, info, all_answers(cfg.protocol))

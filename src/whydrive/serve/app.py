@@ -171,7 +171,8 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
         log = ForensicLog(db_path)
         ans = Answerer(explainer, log, frames_dir, encode_interval_s)
         live = LiveDrive(town, make_driver, ans.offer, ans.explain_now, width, height,
-                         appearance=appearance, seed=seed)
+                         appearance=appearance, seed=seed,
+                         prev_offset_s=explainer.prev_offset_s)
         state.update(log=log, ans=ans, live=live)
         ans.start()
         live.start()
@@ -350,7 +351,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
             raise HTTPException(404, f"no frame {index} in episode {episode}") from e
         from whydrive.dataset.build import prev_offset_frames
 
-        back = prev_offset_frames(replay.log.fps)
+        back = prev_offset_frames(replay.log.fps, ans.ex.prev_offset_s)
         prev = None
         if index >= back:
             prev = await asyncio.to_thread(replay.snapshot, episode, index - back)

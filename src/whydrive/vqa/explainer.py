@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from whydrive.dataset.build import PREV_OFFSET_S
 from whydrive.vqa.data import Vocabulary
 from whydrive.vqa.encoders import SentenceEmbeddings, make_image_encoder
 from whydrive.vqa.models import ModelConfig
@@ -32,6 +33,9 @@ class Explainer:
         self.config: ModelConfig = self.model.cfg
         self.answers: list[str] = list(ckpt["answers"])
         self.temperature = float(ckpt["temperature"])
+        # The previous frame is to be as much earlier as in the training data.
+        offset = ckpt.get("prev_offset_s")
+        self.prev_offset_s = PREV_OFFSET_S if offset is None else float(offset)
         self.vocab = Vocabulary([])
         self.vocab.tokens = list(ckpt["vocab"])
         self.vocab.index = {t: i for i, t in enumerate(self.vocab.tokens)}
@@ -41,7 +45,7 @@ class Explainer:
         self.sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
-        # A live stream asks about frame t with a frame 0.1 s earlier as the previous one:
+        # A live stream asks about frame t with an earlier one as the previous frame:
         # keeping the last few frames' features means each frame goes through the CNN once.
         self._features: OrderedDict[bytes, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
         self.feature_cache_size = 16

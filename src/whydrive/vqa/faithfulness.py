@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from whydrive.dataset.build import prev_offset_frames
+from whydrive.dataset.build import PREV_OFFSET_S, prev_offset_frames
 from whydrive.dataset.protocols import maneuver_of_answer
 from whydrive.drivelog.reader import DriveLog
 from whydrive.sensors.camera import nearest_ground_m
@@ -44,15 +44,16 @@ def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarr
     return names, probs.max(1)
 
 
-def sample_frames(drives: list[str | Path], every: int) -> pd.DataFrame:
+def sample_frames(drives: list[str | Path], every: int, prev_offset_s: float = PREV_OFFSET_S
+                  ) -> pd.DataFrame:
     """Every k-th frame of every episode, with its logged maneuver, segment, whether it
     lies at a segment boundary (the first or last two frames of a maneuver) and `change_m`,
     the distance along the route to the nearest maneuver change (positive when it is still
-    ahead; NaN in an episode of one maneuver)."""
+    ahead; NaN in an episode of one maneuver). `prev` is the frame `prev_offset_s` earlier."""
     rows = []
     for d in drives:
         log = DriveLog(d)
-        back = prev_offset_frames(log.fps)
+        back = prev_offset_frames(log.fps, prev_offset_s)
         for rec in log.episodes:
             t = log.table(rec["episode"]).sort_values("frame").reset_index(drop=True)
             seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
@@ -195,7 +196,8 @@ def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 1
                  batch: int = 16, seed: int = 0, progress: bool = True
                  ) -> tuple[dict, pd.DataFrame]:
     ex = Explainer(model_dir)
-    df = explain_frames(ex, sample_frames(drives, every), batch, seed, progress)
+    df = explain_frames(ex, sample_frames(drives, every, ex.prev_offset_s), batch, seed,
+                        progress)
     res = summarize(df)
     res.update(model=ex.config.kind, every=every)
     df["agree"] = df["pred"] == df["maneuver"]

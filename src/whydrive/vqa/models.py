@@ -39,8 +39,8 @@ class ModelConfig:
     use_image: bool = True
     use_question: bool = True
     use_prev_frame: bool = True
-    """strong only: also look at the dataset's previous frame (0.1 s earlier, see
-    `whydrive.dataset.build.PREV_OFFSET_S`)."""
+    """strong only: also look at the dataset's previous frame (`BuildConfig.prev_offset_s`
+    earlier; the checkpoint keeps the offset, so live use matches)."""
     mirror_augment: bool = True
     """strong only: train on mirrored frames too, with left and right swapped."""
     embed_dim: int = 300

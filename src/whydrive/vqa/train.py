@@ -97,6 +97,15 @@ def default_image_swap(data: str | Path) -> float:
     return 0.5 if protocol == "paper" else 0.0
 
 
+def dataset_prev_offset(data: str | Path) -> float | None:
+    """How much earlier a dataset's previous frames are (s); None where it does not say."""
+    info = Path(data) / "meta" / "info.json"
+    if not info.exists():
+        return None
+    value = json.loads(info.read_text()).get("prev_offset_s")
+    return None if value is None else float(value)
+
+
 def split_segments(items: list[Item], fraction: float, seed: int) -> tuple[list, list]:
     """(train, val) by whole segments, stratified by category."""
     rng = random.Random(seed)
@@ -300,7 +309,7 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
             "image_channels": encoder.channels, "grid_hw": list(grid_hw),
             "temperature": temperature, "state_dict": model.state_dict(),
             "history": history, "best_epoch": best_epoch, "members": tcfg.members,
-            "dataset": str(data),
+            "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)
@@ -310,7 +319,7 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         (out / "config.json").write_text(json.dumps(
             {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "seed",
                                   "temperature", "best_epoch", "members", "dataset",
-                                  "history")},
+                                  "prev_offset_s", "history")},
             indent=1))
     return ckpt
 

@@ -1,8 +1,10 @@
 """Prints one JSON line per measured VQA figure of issues 6 and 7: the strong model on the
 neutral and premise protocols (5000 frames, boundary extras, town01 training, test on held-out
-town01 episodes and town02), its question-only baseline, the paraphrase split, and
-faithfulness on the agent's own town02 drives. About 75 minutes on 2 cores from nothing;
-every step is skipped when its result is already in --out, so an interrupted run resumes.
+town01 episodes and town02), its question-only baseline, the paraphrase split; then the
+faithful recipe (previous frame 0.3 s back, the sky cut off, five answer heads) on the
+neutral test and on the agent's own town02 drives, beside the paper architecture. About two
+hours on 2 cores from nothing; every step is skipped when its result is already in --out,
+so an interrupted run resumes.
 
     python benchmarks/vqa_protocols.py [--out runs/v3]    (from the repository root)
 """
@@ -60,9 +62,29 @@ def main() -> None:
                                which_baselines=("question_only",))
             print(json.dumps({"protocol": protocol, "split": split,
                               **{k: res[k] for k in KEYS if k in res}}), flush=True)
-    res, df = faithfulness(out / "m-neutral-b", [out / "faith-drive-town02"], every=5)
-    write_faithfulness_report(out / "faithfulness", {"strong": (res, df)})
-    print(json.dumps({"faithfulness": res}))
+    # The faithful recipe: the previous frame 0.3 s back shows where the car is now from a
+    # few metres behind; cutting the sky gives the road six rows of grid cells, not three.
+    ds = out / "ds-neutral-5000-p3"
+    if not (ds / "card.json").exists():
+        build_dataset(sources, ds, BuildConfig(protocol="neutral", size="5000",
+                                               boundary_extra=0.4, prev_offset_s=0.3))
+    model = out / "m-faithful"
+    if not (model / "model.pt").exists():
+        train_vqa(ds, model, config_for("strong", crop_top=0.4, input_hw=(192, 448)),
+                  TrainConfig(lr=3e-4, patience=2, members=5))
+    for split in ("test", "test_paraphrase"):
+        res = evaluate_vqa(model, ds, split, out / f"report-faithful-{split}", baselines=False)
+        print(json.dumps({"model": "faithful", "split": split,
+                          **{k: res[k] for k in KEYS if k in res}}), flush=True)
+    paper = out / "m-paper-b"
+    if not (paper / "model.pt").exists():
+        train_vqa(out / "ds-neutral-5000b", paper, config_for("paper"), TrainConfig())
+    results = {}
+    for name, m in (("strong", model), ("paper", paper)):
+        res, df = faithfulness(m, [out / "faith-drive-town02"], every=5)
+        results[name] = (res, df)
+        print(json.dumps({"faithfulness": name, **res}), flush=True)
+    write_faithfulness_report(out / "faithfulness", results)
 
 
 if __name__ == "__main__":

@@ -97,7 +97,7 @@ def test_agreement_by_distance_to_change():
     bins = {(b["from_m"], b["to_m"]): (b["frames"], b["agreement"])
             for b in summarize(df)["agreement_by_change_m"]}
     assert bins == {(-10.0, -3.0): (1, 1.0), (-3.0, -1.0): (1, 0.0), (-1.0, 0.0): (1, 1.0),
-                    (0.0, 3.0): (1, 0.0), (-math.inf, -10.0): (1, 1.0)}
+                    (0.0, 3.0): (1, 0.0), (None, -10.0): (1, 1.0)}
 
 
 @needs_shared

@@ -267,6 +267,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                   "frame's image; default 0.5 for the paper protocol (its questions fix the "
                   "answer), else 0"),
               lr: float = typer.Option(None, "--lr", help="Adam learning rate (default 1e-3)"),
+              patience: int = typer.Option(None, "--patience", help="epochs without a better "
+                                           "validation loss before stopping (default 8)"),
               crop_top: float = typer.Option(None, "--crop-top", help="share of the frame's "
                                              "height cut off the top before the encoder"),
               input_hw: str = typer.Option(None, "--input-hw", help="encoder input HxW, e.g. "
@@ -295,6 +297,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         ckpt = train_vqa(data, out, config_for(model, **kw),
                          TrainConfig(split=split, seed=seed, epochs=epochs, members=members,
                                      **({} if lr is None else {"lr": lr}),
+                                     **({} if patience is None else {"patience": patience}),
                                      image_swap=default_image_swap(data) if image_swap is None
                                      else image_swap))
     except ValueError as e:

@@ -161,7 +161,9 @@ def summarize(df: pd.DataFrame) -> dict:
     if "change_m" in df:
         bins = pd.cut(df["change_m"], CHANGE_BINS_M, right=False)
         for interval, g in df.groupby(bins, observed=True):
-            by_change.append({"from_m": float(interval.left), "to_m": float(interval.right),
+            # Open ends are null: JSON has no infinity.
+            by_change.append({"from_m": None if np.isinf(interval.left) else float(interval.left),
+                              "to_m": None if np.isinf(interval.right) else float(interval.right),
                               "frames": len(g), "agreement": float(g["agree"].mean())})
     return {
         "frames": len(df),
@@ -250,8 +252,11 @@ def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataF
             for b in results[n][0]["agreement_by_change_m"]:
                 cell = rows.setdefault((b["from_m"], b["to_m"]), [""] * len(names))
                 cell[i] = f"{b['frames']}, {b['agreement']:.3f}"
-        for (lo, hi), cells in sorted(rows.items()):
-            lines.append(f"| [{lo:g}, {hi:g}) | " + " | ".join(cells) + " |")
+        for (lo, hi), cells in sorted(rows.items(), key=lambda r: -np.inf if r[0][0] is None
+                                      else r[0][0]):
+            span = ("below " + f"{hi:g}" if lo is None else f"{lo:g} or more" if hi is None
+                    else f"[{lo:g}, {hi:g})")
+            lines.append(f"| {span} | " + " | ".join(cells) + " |")
     for n in names:
         res, df = results[n]
         fig, ax = plt.subplots(figsize=(12, 2.2))

@@ -302,13 +302,13 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                      else image_swap))
     except ValueError as e:
         _fail(str(e))
-    hist, epoch = ckpt["history"], ckpt["best_epoch"]
+    epoch = ckpt["best_epoch"]
     if ckpt["members"] == 1:
-        hist, epoch = [hist], [epoch]
-    val = [h[e].get("val_accuracy") for h, e in zip(hist, epoch, strict=True)]
-    typer.echo(json.dumps({"out": str(out), "best_epoch": epoch if ckpt["members"] > 1
-                           else epoch[0], "val_accuracy": val if ckpt["members"] > 1
-                           else val[0], "temperature": ckpt["temperature"]}))
+        val = ckpt["history"][epoch].get("val_accuracy")
+    else:
+        val = [h[e].get("val_accuracy") for h, e in zip(ckpt["history"], epoch, strict=True)]
+    typer.echo(json.dumps({"out": str(out), "best_epoch": epoch, "val_accuracy": val,
+                           "temperature": ckpt["temperature"]}))
 
 
 @vqa_app.command("evaluate")

@@ -42,6 +42,10 @@ FADE_M = (180.0, 295.0)
 LOD_M = 80.0
 """Chunks further than this (eye to box) draw their simpler shapes: rows of windows become
 bands, trees coarser crowns; small details (bushes, lamp heads, sign numerals) are left out."""
+FOV_DEG = 90.0
+"""Default horizontal field of view of the car's camera."""
+MOUNT_HEIGHT_M = 1.5
+"""Default height of the camera above the road."""
 LP_THREADS_DEFAULT = "2"
 """llvmpipe rasteriser threads when LP_NUM_THREADS is not set (best measured on 2 cores)."""
 
@@ -155,7 +159,7 @@ class Camera:
     """
 
     def __init__(self, town: Town | str, width: int = 640, height: int = 480,
-                 fov_deg: float = 90.0, mount_height_m: float = 1.5,
+                 fov_deg: float = FOV_DEG, mount_height_m: float = MOUNT_HEIGHT_M,
                  appearance: Appearance | str | None = None, seed: int = 0,
                  pitch_deg: float = 0.0) -> None:
         if width <= 0 or height <= 0:
@@ -338,8 +342,8 @@ def render_route_frame(town: Town | str, seed: int, at_m: float, width: int = 64
         return cam.render(x, y, yaw)
 
 
-def nearest_ground_m(fov_deg: float = 90.0, width: int = 640, height: int = 480,
-                     mount_height_m: float = 1.5, pitch_deg: float = 0.0) -> float:
+def nearest_ground_m(fov_deg: float = FOV_DEG, width: int = 640, height: int = 480,
+                     mount_height_m: float = MOUNT_HEIGHT_M, pitch_deg: float = 0.0) -> float:
     """How far ahead of the camera (on flat ground) the bottom image row looks: the road
     nearer than this is out of view. Defaults are `Camera`'s."""
     below = math.atan(math.tan(math.radians(fov_deg) / 2) * height / width) \

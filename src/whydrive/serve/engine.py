@@ -131,7 +131,7 @@ class Answerer:
                                           daemon=True),
                          threading.Thread(target=self._encode_loop, name="vqa-encode",
                                           daemon=True)]
-        self.need_prev = self.ex.needs_prev
+        self.need_prev = explainer.config.reads_prev_frame
         self.stats = {"batches": 0, "answers": 0, "head_s": 0.0, "log_s": 0.0, "encodes": 0,
                       "encode_s": 0.0}
         """Running totals, shown by /api/state, to see where an answer's time goes."""

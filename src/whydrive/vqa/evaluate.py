@@ -75,8 +75,7 @@ def predict(model, ckpt: dict, data: Path, items: list[Item], progress: bool = T
                                  cfg.crop_top)
     cache = FeatureCache(data, encoder)
     exs = examples(items, False)
-    need = {e.image for e in exs} | ({e.prev for e in exs} if cfg.kind == "strong"
-                                      and cfg.use_prev_frame else set())
+    need = {e.image for e in exs} | ({e.prev for e in exs} if cfg.reads_prev_frame else set())
     cache.ensure(sorted(need), progress=progress)
     batcher = Batcher(cfg, cache, vocab, ckpt["answers"],
                       SentenceEmbeddings() if cfg.kind == "strong" else None)

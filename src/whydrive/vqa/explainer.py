@@ -83,10 +83,6 @@ class Explainer:
             batch["qvec"] = self.sentences(questions)
         return batch
 
-    @property
-    def needs_prev(self) -> bool:
-        return self.config.kind == "strong" and self.config.use_prev_frame
-
     @torch.no_grad()
     def from_features(self, pooled: torch.Tensor, grid: torch.Tensor,
                       prev_grid: torch.Tensor | None, questions: list[str]) -> np.ndarray:
@@ -97,13 +93,12 @@ class Explainer:
     def probabilities(self, frames: list[np.ndarray], questions: list[str],
                       prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
         """(N, n_answers) calibrated probabilities."""
+        prev = self.config.reads_prev_frame
         if prev_frames is None:
             prev_frames = frames
-        pooled, grid = self._encode(list(frames) + (list(prev_frames) if self.needs_prev
-                                                    else []))
+        pooled, grid = self._encode(list(frames) + (list(prev_frames) if prev else []))
         n = len(frames)
-        return self.from_features(pooled[:n], grid[:n], grid[n:] if self.needs_prev else None,
-                                  questions)
+        return self.from_features(pooled[:n], grid[:n], grid[n:] if prev else None, questions)
 
     def explain(self, frame: np.ndarray, question: str, prev_frame: np.ndarray | None = None,
                 k: int = 5) -> list[Answer]:

@@ -33,6 +33,8 @@ from whydrive.world.maneuver import MANEUVERS, Maneuver
 WHY = "Why is the car doing this?"
 CHANGE_BINS_M = (-np.inf, -10.0, -3.0, -1.0, 0.0, 3.0, 10.0, np.inf)
 """Edges of the distance-to-change bins (m; positive: the change is still ahead)."""
+_BIN_SPANS = list(itertools.pairwise(None if np.isinf(e) else float(e) for e in CHANGE_BINS_M))
+"""(from_m, to_m) of each bin as written to JSON, which has no infinity: null."""
 
 
 def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarray]:
@@ -159,12 +161,11 @@ def summarize(df: pd.DataFrame) -> dict:
     cats = sorted(set(truth))
     by_change = []
     if "change_m" in df:
-        bins = pd.cut(df["change_m"], CHANGE_BINS_M, right=False)
-        for interval, g in df.groupby(bins, observed=True):
-            # Open ends are null: JSON has no infinity.
-            by_change.append({"from_m": None if np.isinf(interval.left) else float(interval.left),
-                              "to_m": None if np.isinf(interval.right) else float(interval.right),
-                              "frames": len(g), "agreement": float(g["agree"].mean())})
+        bins = pd.cut(df["change_m"], CHANGE_BINS_M, right=False, labels=False)
+        for k, g in df.groupby(bins):
+            lo, hi = _BIN_SPANS[int(k)]
+            by_change.append({"from_m": lo, "to_m": hi, "frames": len(g),
+                              "agreement": float(g["agree"].mean())})
     return {
         "frames": len(df),
         "agreement": float(df["agree"].mean()),
@@ -247,14 +248,12 @@ def write_faithfulness_report(out: Path, results: dict[str, tuple[dict, pd.DataF
                   "maneuver's road.", "",
                   "| distance (m) | " + " | ".join(f"{n} (frames, agreement)" for n in names)
                   + " |", "|---|" + "---|" * len(names)]
-        rows: dict[tuple, list[str]] = {}
-        for i, n in enumerate(names):
-            for b in results[n][0]["agreement_by_change_m"]:
-                cell = rows.setdefault((b["from_m"], b["to_m"]), [""] * len(names))
-                cell[i] = f"{b['frames']}, {b['agreement']:.3f}"
-        for (lo, hi), cells in sorted(rows.items(), key=lambda r: -np.inf if r[0][0] is None
-                                      else r[0][0]):
-            span = ("below " + f"{hi:g}" if lo is None else f"{lo:g} or more" if hi is None
+        got = {n: {(b["from_m"], b["to_m"]): b for b in results[n][0]["agreement_by_change_m"]}
+               for n in names}
+        for lo, hi in _BIN_SPANS:
+            cells = [f"{b['frames']}, {b['agreement']:.3f}" if (b := got[n].get((lo, hi)))
+                     else "" for n in names]
+            span = (f"below {hi:g}" if lo is None else f"{lo:g} or more" if hi is None
                     else f"[{lo:g}, {hi:g})")
             lines.append(f"| {span} | " + " | ".join(cells) + " |")
     for n in names:

@@ -43,6 +43,10 @@ class ModelConfig:
     earlier; the checkpoint keeps the offset, so live use matches)."""
     mirror_augment: bool = True
     """strong only: train on mirrored frames too, with left and right swapped."""
+
+    @property
+    def reads_prev_frame(self) -> bool:
+        return self.kind == "strong" and self.use_prev_frame
     embed_dim: int = 300
     hidden: int = 1024
     head_hidden: int = 1000

@@ -90,19 +90,19 @@ def config_for(kind: str, **kw) -> ModelConfig:
     raise ValueError(f"model is {kind!r}, expected paper or strong")
 
 
+def _dataset_info(data: str | Path) -> dict:
+    info = Path(data) / "meta" / "info.json"
+    return json.loads(info.read_text()) if info.exists() else {}
+
+
 def default_image_swap(data: str | Path) -> float:
     """0.5 for datasets whose questions fix their answers (the paper protocol), else 0."""
-    info = Path(data) / "meta" / "info.json"
-    protocol = json.loads(info.read_text()).get("protocol") if info.exists() else None
-    return 0.5 if protocol == "paper" else 0.0
+    return 0.5 if _dataset_info(data).get("protocol") == "paper" else 0.0
 
 
 def dataset_prev_offset(data: str | Path) -> float | None:
     """How much earlier a dataset's previous frames are (s); None where it does not say."""
-    info = Path(data) / "meta" / "info.json"
-    if not info.exists():
-        return None
-    value = json.loads(info.read_text()).get("prev_offset_s")
+    value = _dataset_info(data).get("prev_offset_s")
     return None if value is None else float(value)
 
 
@@ -160,7 +160,7 @@ class Batcher:
     def __call__(self, exs: list[Example]) -> dict:
         pooled, grid = self.cache.get([e.image for e in exs])
         batch = {"pooled": pooled, "grid": grid}
-        if self.cfg.kind == "strong" and self.cfg.use_prev_frame:
+        if self.cfg.reads_prev_frame:
             batch["prev_grid"] = self.cache.get([e.prev for e in exs])[1]
         qs = [e.question for e in exs]
         batch["tokens"], batch["lengths"] = self.vocab.batch(qs)
@@ -267,6 +267,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     """Train one model (or `tcfg.members` of them, answering together); returns the
     checkpoint dict (also saved to `out/model.pt`). With several members `history` and
     `best_epoch` are lists, one entry per member."""
+    if tcfg.members < 1:
+        raise ValueError(f"members is {tcfg.members}, expected at least 1")
     torch.manual_seed(tcfg.seed)
     random.seed(tcfg.seed)
     np.random.seed(tcfg.seed)
@@ -281,14 +283,12 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     train_items, val_items = split_segments(items, tcfg.val_fraction, tcfg.seed)
     train_ex, val_ex = examples(train_items, mirror), examples(val_items, False)
     need = {e.image for e in train_ex + val_ex}
-    if mcfg.kind == "strong" and mcfg.use_prev_frame:
+    if mcfg.reads_prev_frame:
         need |= {e.prev for e in train_ex + val_ex}
     cache.ensure(sorted(need), progress=progress)
     grid_hw = tuple(cache.grid.shape[2:])
     sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
     batcher = Batcher(mcfg, cache, vocab, answers, sentences)
-    if tcfg.members < 1:
-        raise ValueError(f"members is {tcfg.members}, expected at least 1")
     fitted = []
     for k in range(tcfg.members):
         if k:

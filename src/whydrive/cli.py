@@ -332,8 +332,13 @@ def town_view(name: str = typer.Argument(..., help=TOWN_HELP),
               at: float = typer.Option(0.0, "--at", help="metres along the route"),
               width: int = typer.Option(640, "--width"),
               height: int = typer.Option(480, "--height"),
-              appearance: str = typer.Option(None, "--appearance", help="preset name")) -> None:
-    """Render the first-person camera frame at a point of a random route."""
+              appearance: str = typer.Option(None, "--appearance", help="preset name"),
+              traffic: str = typer.Option("none", "--traffic",
+                                          help="none, light or busy: SUMO's cars, parked "
+                                               "cars, pedestrians and lights, seeded by --seed")
+              ) -> None:
+    """Render the first-person camera frame at a point of a random route (in traffic: the
+    ego stands there while the traffic runs a warm-up, then the frame shows it)."""
     import numpy as np
     from PIL import Image
 
@@ -346,6 +351,7 @@ def town_view(name: str = typer.Argument(..., help=TOWN_HELP),
         _choice("--appearance", appearance, tuple(PRESETS))
     _out_file("--out", out, tuple(sorted(Image.registered_extensions())))
     _at_least("--at", at, 0.0)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     town = _town(name)
     try:
         route = Route.random(town, np.random.default_rng(seed))
@@ -357,7 +363,8 @@ def town_view(name: str = typer.Argument(..., help=TOWN_HELP),
     from whydrive.sensors.camera import render_route_frame
 
     frame = render_route_frame(town, seed, at, width=width, height=height,
-                               appearance=appearance)
+                               appearance=appearance,
+                               traffic=None if traffic == "none" else traffic)
     with _removed_on_failure(out):
         out.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(frame).save(out)
@@ -374,29 +381,51 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
                 town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                 routes: int = typer.Option(100, "--routes"),
                 seed: int = typer.Option(0, "--seed"),
+                traffic: str = typer.Option("none", "--traffic",
+                                            help="none, light or busy: SUMO's cars, parked "
+                                                 "cars, pedestrians and lights"),
                 as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
-    """Drive N random routes and report success, departures, collisions and mean speed."""
+    """Drive N random routes and report success, departures, collisions and mean speed;
+    in traffic also collisions by class, red-light violations, time over the speed limit,
+    time stopped and the largest lateral acceleration."""
     _choice("--driver", driver, ("expert", "agent"))
     _at_least("--routes", routes, 1)
     _seed(seed)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     the_town = _town(town)
     from whydrive.agent.evaluate import evaluate_driver
+    from whydrive.config import EnvConfig
 
     if driver == "expert":
         from whydrive.agent.expert import expert_policy as make_policy
     else:
         make_policy = _agent(model or _default_agent())
+        if traffic != "none":
+            make_policy = _paper_state_only(make_policy)
     from rich.progress import Progress
 
     with Progress(transient=True, disable=as_json) as prog:
         task = prog.add_task(f"{driver} on {town}", total=routes)
         try:
-            result = evaluate_driver(the_town, make_policy, routes, seed, None,
+            result = evaluate_driver(the_town, make_policy, routes, seed,
+                                     EnvConfig(traffic=traffic),
                                      progress=lambda k, res: prog.advance(task))
         except ValueError as e:  # e.g. an agent trained for another env
             _fail(str(e))
     result["driver"] = driver
     typer.echo(json.dumps(result))
+
+
+def _paper_state_only(make_policy):
+    """An agent trained on the paper's state, in an env whose observation adds the hazard
+    features: it is given the paper's state alone (so it drives blind to the traffic)."""
+
+    def make(env_config):
+        policy, reset = make_policy(env_config)
+        n = 3 + 2 * env_config.n_waypoints
+        return (lambda obs: policy(obs[:n])), reset
+
+    return make
 
 
 # ---- agent --------------------------------------------------------------------------------
@@ -1072,22 +1101,32 @@ def log_export(db: Path = typer.Option(..., "--db"),
 
 @bench_app.command("sim")
 def bench_sim(as_json: bool = typer.Option(True, "--json/--no-json"),
-              runs: int = typer.Option(5, "--runs")) -> None:
-    """State-only env steps per second on random town01 routes (median of runs)."""
+              runs: int = typer.Option(5, "--runs"),
+              traffic: str = typer.Option("none", "--traffic",
+                                          help="none, light or busy: SUMO's traffic too")
+              ) -> None:
+    """State-only env steps per second on random town01 routes (median of runs), wall
+    clock and this process's CPU time."""
     _at_least("--runs", runs, 1)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     from whydrive.bench.sim import sim_steps_per_s
 
-    typer.echo(json.dumps(sim_steps_per_s(runs=runs)))
+    typer.echo(json.dumps(sim_steps_per_s(runs=runs, traffic=traffic)))
 
 
 @bench_app.command("render")
 def bench_render(as_json: bool = typer.Option(True, "--json/--no-json"),
-                 runs: int = typer.Option(5, "--runs")) -> None:
+                 runs: int = typer.Option(5, "--runs"),
+                 traffic: str = typer.Option("none", "--traffic",
+                                             help="none, light or busy: every actor drawn, "
+                                                  "and the ID pass for their boxes")) -> None:
     """Camera frames per second at 640x480, full town scene, readback included."""
     _at_least("--runs", runs, 1)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     from whydrive.sensors.camera import benchmark_fps
 
-    typer.echo(json.dumps(benchmark_fps(runs=runs)))
+    typer.echo(json.dumps(benchmark_fps(runs=runs,
+                                        traffic=None if traffic == "none" else traffic)))
 
 
 @bench_app.command("vqa")

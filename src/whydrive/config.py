@@ -10,7 +10,10 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from whydrive.world.traffic import TrafficConfig
 
 T = TypeVar("T")
 
@@ -70,3 +73,68 @@ class EnvConfig:
     camera_every: int = 1
     """Env steps per new camera frame: the camera may run slower than the physics."""
     camera_appearance: str = "noon"
+    traffic: str | TrafficConfig = "none"
+    """Traffic in the town: a preset name ("none", "light", "busy") or a
+    `whydrive.world.traffic.TrafficConfig`. "none" is today's static town, bit for bit;
+    anything else adds the hazard features to the observation (`whydrive.env.hazards`) and
+    the rules below."""
+    traffic_backend: str = "auto"
+    """How SUMO runs: "libsumo" (in process, fastest, one simulation per process), "traci"
+    (a SUMO subprocess, any number) or "auto" (libsumo while no other simulation holds it)."""
+    speed_limit_kmh: float = 30.0
+    """In traffic: the town's speed limit, which every speed sign shows."""
+    speeding_penalty: float = 1.0
+    """In traffic: reward taken per physics tick and m/s over the speed limit."""
+    red_light_penalty: float = 100.0
+    """In traffic: reward taken once for each stop line crossed on red (the episode goes on)."""
+    tyre_lateral_accel_mps2: float = 6.0
+    """In traffic: the tyres hold no more lateral acceleration than this; steering beyond it
+    is cut to it (the car runs wide), so an 8.25 m junction turn tops out near 7 m/s."""
+    light_wait_s: float = 60.0
+    """In traffic: time-limit allowance for each signalised stop line on the route (a light
+    cycle is about 50 s)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.traffic, dict):
+            # A config read back from JSON: the TrafficConfig's fields.
+            from whydrive.world.traffic import TrafficConfig
+
+            object.__setattr__(self, "traffic", from_dict(TrafficConfig, self.traffic,
+                                                          where="EnvConfig.traffic"))
+        elif isinstance(self.traffic, str):
+            if self.traffic != "none":
+                from whydrive.world.traffic import TrafficConfig
+
+                try:
+                    TrafficConfig.preset(self.traffic)
+                except ValueError:
+                    raise ValueError(f"EnvConfig.traffic is {self.traffic!r}, expected a preset "
+                                     f"name (none, light, busy) or a TrafficConfig") from None
+        elif not _is_traffic_config(self.traffic):
+            raise ValueError(f"EnvConfig.traffic is {self.traffic!r}, expected a preset name "
+                             f"(none, light, busy) or a TrafficConfig")
+        if self.traffic_backend not in ("auto", "libsumo", "traci"):
+            raise ValueError(f"EnvConfig.traffic_backend is {self.traffic_backend!r}, expected "
+                             f"'auto', 'libsumo' or 'traci'")
+
+    @property
+    def traffic_config(self) -> TrafficConfig:
+        """`traffic` as a TrafficConfig (preset names resolved)."""
+        from whydrive.world.traffic import TrafficConfig
+
+        if isinstance(self.traffic, str):
+            return TrafficConfig.preset(self.traffic)
+        return self.traffic
+
+    @property
+    def has_traffic(self) -> bool:
+        """Whether anything moves or signals: the hazard features and rules apply."""
+        if isinstance(self.traffic, str):
+            return self.traffic != "none"
+        return not self.traffic.is_none
+
+
+def _is_traffic_config(value: Any) -> bool:
+    from whydrive.world.traffic import TrafficConfig
+
+    return isinstance(value, TrafficConfig)

@@ -10,10 +10,30 @@ collision, +100 at the goal; the episode ends on either, or is truncated at a ti
 
 The physics runs at 30 Hz. With `action_repeat` k an env step holds the action for k ticks
 and returns the sum of their rewards.
+
+Traffic (`EnvConfig.traffic` other than "none"; "none" is the static town above, bit for
+bit): SUMO's cars, parked cars, pedestrians and traffic lights (`whydrive.world.traffic`),
+created afresh at every reset from a seed the env's generator draws, clear of the ego's
+start. Then:
+  - the observation has `hazards.N_HAZARD` more values after the waypoints (layout in
+    `whydrive.env.hazards`): lead car, stop line and light, pedestrian, parked car, limit;
+  - overlapping a car, parked car or pedestrian (oriented footprints) is a collision:
+    -200 and the end, `info["collision_with"]` names the class;
+  - crossing a stop line on red is a violation: counted, and `red_light_penalty` off the
+    reward; the episode goes on;
+  - over the speed limit (`speed_limit_kmh`, 30 km/h) each tick costs `speeding_penalty`
+    per m/s over;
+  - the tyres hold at most `tyre_lateral_accel_mps2`: steering that asks for more is cut
+    to it in the vehicle model (a hard cap, so that nothing takes a junction at 14 m/s;
+    the car runs wide instead and leaves the road);
+  - the time limit grows by `light_wait_s` for each signalised stop line on the route.
+`info` adds every actor in the car's frame, the next stop line and its light, the hazards
+in metres, and the episode's violations so far.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -23,6 +43,12 @@ from highway_env.road.road import Road
 
 from whydrive.config import EnvConfig
 from whydrive.env.ground_truth import PropIndex
+from whydrive.env.hazards import (
+    EGO_HALF_LENGTH_M,
+    HAZARD_HIGH,
+    HAZARD_LOW,
+    RouteHazards,
+)
 from whydrive.world.maneuver import Maneuver
 from whydrive.world.route import Route
 from whydrive.world.town import Town
@@ -34,6 +60,10 @@ COLLISION_REWARD = -200.0
 GOAL_REWARD = 100.0
 GOAL_TOLERANCE_M = 1.0
 BRANCHES = ("straight", "left", "right")
+KEEP_CLEAR_M = 20.0
+"""In traffic, no car (moving or parked) starts within this of the ego's start."""
+STOPPED_MPS = 0.1
+"""Below this speed the car counts as stopped (`time_stopped_s`)."""
 
 
 class TownDriveEnv(gym.Env):
@@ -42,9 +72,12 @@ class TownDriveEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, town: str | Town = "town01", config: EnvConfig | None = None,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, traffic: str | None = None) -> None:
+        """`traffic` (a preset name), when given, replaces `config.traffic`."""
         self.town = town if isinstance(town, Town) else Town.named(town)
         self.config = config or EnvConfig()
+        if traffic is not None:
+            self.config = dataclasses.replace(self.config, traffic=traffic)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} is not supported; expected one of "
                              f"{self.metadata['render_modes']}")
@@ -54,6 +87,10 @@ class TownDriveEnv(gym.Env):
         low = np.array([0.0, -5.0, -math.pi] + [-reach] * 2 * n, dtype=np.float32)
         high = np.array([self.config.max_speed_mps, 5.0, math.pi] + [reach] * 2 * n,
                         dtype=np.float32)
+        self._traffic_cfg = self.config.traffic_config if self.config.has_traffic else None
+        if self._traffic_cfg is not None:
+            low = np.concatenate([low, HAZARD_LOW])
+            high = np.concatenate([high, HAZARD_HIGH])
         state_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.observation_space = state_space
         if self.config.observe_camera:
@@ -69,8 +106,12 @@ class TownDriveEnv(gym.Env):
         self.props = PropIndex(self.town)
         self.route: Route | None = None
         self.car: EgoCar | None = None
-        self._obs = np.zeros(3 + 2 * n, dtype=np.float32)
+        self._obs = np.zeros(len(low), dtype=np.float32)
         self._wp = np.zeros(2 * n)
+        self.traffic = None
+        self.hazards: RouteHazards | None = None
+        self._backend = self.config.traffic_backend
+        self.speed_limit_mps = self.config.speed_limit_kmh / 3.6
 
     # ---- gymnasium API ------------------------------------------------------------------
 
@@ -96,7 +137,47 @@ class TownDriveEnv(gym.Env):
         self.outcome = "running"
         self.episode_reward = 0.0
         self._frame = None
+        if self._traffic_cfg is not None:
+            self._reset_traffic(int(self.np_random.integers(2**31 - 1)))
         return self._observe(), self._info()
+
+    def _reset_traffic(self, seed: int) -> None:
+        from whydrive.world.traffic import Traffic
+
+        route, car = self.route, self.car
+        self._close_traffic()
+        x0, y0 = float(route.x[0]), float(route.y[0])
+        keep = (x0, y0, KEEP_CLEAR_M)
+        backend = "libsumo" if self._backend == "auto" else self._backend
+        try:
+            self.traffic = Traffic.create(self.town, self._traffic_cfg, seed,
+                                          backend=backend, keep_clear=keep)
+        except RuntimeError as e:
+            if self._backend != "auto" or "one simulation per process" not in str(e):
+                raise
+            # Another simulation holds this process's libsumo: this env runs SUMO as a
+            # subprocess from now on.
+            self._backend = "traci"
+            self.traffic = Traffic.create(self.town, self._traffic_cfg, seed,
+                                          backend="traci", keep_clear=keep)
+        # A stop line the car cannot stop for at the start (full brakes) is not its own.
+        reach = EGO_HALF_LENGTH_M + car.speed ** 2 / (2 * self.config.max_brake_mps2)
+        self.hazards = RouteHazards(route, self.traffic, self.speed_limit_mps, reach)
+        self.hazards.read(x0, y0, float(car.heading))
+        self.time_limit_s += self.config.light_wait_s * len(self.hazards.stops)
+        self.collision_with = "none"
+        self.red_light_violations = 0
+        self.speed_limit_excess_s = 0.0
+        self.time_stopped_s = 0.0
+        self.lateral_accel_mps2 = 0.0
+        self.max_lateral_accel_mps2 = 0.0
+        self._red_light = False
+        self._steer_rad = 0.0
+
+    def _close_traffic(self) -> None:
+        if self.traffic is not None:
+            self.traffic.close()
+            self.traffic = None
 
     def step(self, action):
         cfg = self.config
@@ -106,6 +187,8 @@ class TownDriveEnv(gym.Env):
         self._steer, self._throttle = steer, throttle
         accel = throttle * (cfg.max_accel_mps2 if throttle >= 0 else cfg.max_brake_mps2)
         car, route = self.car, self.route
+        if self.traffic is not None:
+            return self._step_traffic(steer, accel)
         car.action = {"steering": steer * cfg.max_steer_rad, "acceleration": accel}
         reward = 0.0
         terminated = truncated = False
@@ -141,6 +224,81 @@ class TownDriveEnv(gym.Env):
         self.episode_reward += reward
         return self._observe(), reward, terminated, truncated, self._info()
 
+    def _step_traffic(self, steer: float, accel: float):
+        """`step` with traffic: the static town's loop plus SUMO, the actors and the rules."""
+        cfg, car, route, hz, traffic = self.config, self.car, self.route, self.hazards, \
+            self.traffic
+        dt, limit = cfg.dt_s, self.speed_limit_mps
+        half_l = car.LENGTH / 2
+        reward = 0.0
+        terminated = truncated = False
+        self._red_light = False
+        for _ in range(cfg.action_repeat):
+            delta = steer * cfg.max_steer_rad
+            v = car.speed
+            # The tyre limit: sin(beta) v^2 / (L/2) is the bicycle's lateral acceleration.
+            if v > 1.0:
+                cap = cfg.tyre_lateral_accel_mps2 * half_l / (v * v)
+                if cap < 1.0:
+                    dmax = math.atan(2.0 * math.tan(math.asin(cap)))
+                    if abs(delta) > dmax:
+                        delta = math.copysign(dmax, delta)
+            car.action = {"steering": delta, "acceleration": accel}
+            self._steer_rad = delta
+            car.step(dt)
+            if car.speed < 0.0:
+                car.speed = 0.0
+            elif car.speed > cfg.max_speed_mps:
+                car.speed = cfg.max_speed_mps
+            self.t += dt
+            x, y = car.position
+            x, y = float(x), float(y)
+            heading = math.remainder(float(car.heading), math.tau)
+            self.i = route.track(x, y, self.i)
+            d, phi = route.frenet(x, y, car.heading, self.i)
+            self._d, self._phi = d, phi
+            # The tick turned the car at the speed it began with.
+            a_lat = v * v * abs(math.sin(math.atan(0.5 * math.tan(delta)))) / half_l
+            v = car.speed
+            self.lateral_accel_mps2 = a_lat
+            if a_lat > self.max_lateral_accel_mps2:
+                self.max_lateral_accel_mps2 = a_lat
+            traffic.step(x, y, heading, v)
+            hit, red = hz.tick(self.i, x, y, heading)
+            if abs(d) > cfg.departure_offset_m:
+                reward += DEPARTURE_REWARD
+                self.outcome, terminated = "departure", True
+            elif self.props.collides(x, y, car.heading, self.i, d, self._sides):
+                reward += COLLISION_REWARD
+                self.outcome, terminated = "collision", True
+                self.collision_with = "prop"
+            elif hit is not None:
+                reward += COLLISION_REWARD
+                self.outcome, terminated = "collision", True
+                self.collision_with = hit
+            elif route.s[self.i] >= route.length - GOAL_TOLERANCE_M:
+                reward += GOAL_REWARD
+                self.outcome, terminated = "goal", True
+            else:
+                reward += abs(v * math.cos(phi)) - abs(v * math.sin(phi)) - abs(v) * abs(d)
+            if red:
+                self._red_light = True
+                self.red_light_violations += 1
+                reward -= cfg.red_light_penalty
+            if v > limit:
+                reward -= cfg.speeding_penalty * (v - limit)
+                self.speed_limit_excess_s += dt
+            elif v < STOPPED_MPS:
+                self.time_stopped_s += dt
+            if terminated:
+                break
+            if self.t >= self.time_limit_s:
+                self.outcome, truncated = "timeout", True
+                break
+        self.steps += 1
+        self.episode_reward += reward
+        return self._observe(), reward, terminated, truncated, self._info()
+
     # ---- state, observation and ground truth -----------------------------------------------
 
     def _observe(self) -> np.ndarray:
@@ -152,7 +310,12 @@ class TownDriveEnv(gym.Env):
         obs[0] = car.speed
         obs[1] = self._d
         obs[2] = self._phi
-        obs[3:] = self._wp
+        if self.hazards is None:
+            obs[3:] = self._wp
+        else:
+            m = 3 + len(self._wp)
+            obs[3:m] = self._wp
+            self.hazards.features(self.i, float(car.speed), obs[m:])
         if not self.config.observe_camera:
             return obs.copy()
         if self._frame is None or self.steps % self.config.camera_every == 0:
@@ -176,6 +339,7 @@ class TownDriveEnv(gym.Env):
         return self._render_frame()
 
     def close(self) -> None:
+        self._close_traffic()
         if self._camera is not None:
             self._camera.close()
             self._camera = None
@@ -186,7 +350,7 @@ class TownDriveEnv(gym.Env):
         lane = route.lanes[int(route.lane_index[i])]
         branch = int(route.branch_code[i])
         x, y = car.position
-        return {
+        info = {
             "maneuver": Maneuver.from_code(int(route.maneuver[i])).value,
             "lane": lane.id,
             "element": lane.element,
@@ -213,3 +377,15 @@ class TownDriveEnv(gym.Env):
             "outcome": self.outcome,
             "is_success": self.outcome == "goal",
         }
+        if self.hazards is not None:
+            info.update(self.hazards.info(i))
+            info["steering_rad"] = self._steer_rad  # as the tyres took it
+            info["speed_limit_mps"] = self.speed_limit_mps
+            info["collision_with"] = self.collision_with
+            info["red_light_violation"] = self._red_light
+            info["red_light_violations"] = self.red_light_violations
+            info["speed_limit_excess_s"] = self.speed_limit_excess_s
+            info["time_stopped_s"] = self.time_stopped_s
+            info["lateral_accel_mps2"] = self.lateral_accel_mps2
+            info["max_lateral_accel_mps2"] = self.max_lateral_accel_mps2
+        return info

@@ -120,6 +120,80 @@ def test_conflicting_approaches_never_green_together(town01, cache):
         assert len(set(tr.cycles.values())) > 1  # cycle lengths differ between junctions
 
 
+def _ego_wait(town, cache, signals: str, seed: int) -> tuple[float, list[int]]:
+    """The ego drives up to the last approach of the first junction (40 m at 5 m/s) and
+    waits 3 m before its stop line, with no other car in town: the seconds it waits for
+    green, and the approaches that were green in the meantime (in order)."""
+    cfg = TrafficConfig(lights=True, signals=signals)
+    with Traffic.create(town, cfg, seed=seed, cache=cache) as tr:
+        jid = tr._tls_ids[0]
+        h = [lt for lt in tr.lights() if lt.junction == jid][-1].heading
+        sl = [lt for lt in tr.lights() if lt.junction == jid][-1].stop_line
+        others: list[int] = []
+        for k in range(int(120 * 30)):
+            back = max(40.0 - 5.0 * k / 30, 3.0)
+            tr.step(sl[0] - math.cos(h) * (back + 2.5), sl[1] - math.sin(h) * (back + 2.5), h,
+                    5.0 if back > 3.0 else 0.0)
+            now = [lt.state for lt in tr.lights() if lt.junction == jid]
+            if back == 3.0:
+                if now[-1] == "G":
+                    return k / 30 - 37.0 / 5.0, others
+                g = [i for i, st in enumerate(now) if st == "G"]
+                if g and (not others or others[-1] != g[0]):
+                    others.append(g[0])
+        raise AssertionError("the ego's light never turned green")
+
+
+def test_actuated_signals_skip_empty_approaches_and_serve_the_ego(town01, cache):
+    waits = {"actuated": [], "fixed": []}
+    served = []
+    for seed in range(4):
+        for signals in waits:
+            w, others = _ego_wait(town01, cache, signals, seed)
+            waits[signals].append(w)
+            if signals == "actuated":
+                served.append(others)
+    # The ego's demand is seen: once it waits, at most the green already running finishes
+    # (an approach nobody waits at gets no more than its minimum), and no approach nobody
+    # waits at is served after that.
+    assert all(len(o) <= 1 for o in served), served
+    assert sum(waits["actuated"]) < sum(waits["fixed"]), waits
+    with pytest.raises(ValueError, match="signals is 'smart', expected 'actuated' or 'fixed'"):
+        TrafficConfig(signals="smart")
+
+
+def _walk_runs(town, cache, cfg: TrafficConfig, seconds: float = 120.0) -> list[int]:
+    """Ticks each walk phase lasted, over all junctions."""
+    with Traffic.create(town, cfg, seed=2, cache=cache) as tr:
+        api = tr._api
+        walk = {j: [i for i, g in enumerate(api.trafficlight.getControlledLinks(j))
+                    if g and g[0][0].startswith(":")] for j in tr._tls_ids}
+        runs, cur = [], dict.fromkeys(tr._tls_ids, 0)
+        for _ in range(int(seconds * 30)):
+            tr.step()
+            for j in tr._tls_ids:
+                st = api.trafficlight.getRedYellowGreenState(j)
+                if any(st[i] == "G" for i in walk[j]):
+                    cur[j] += 1
+                elif cur[j]:
+                    runs.append(cur[j])
+                    cur[j] = 0
+        return runs
+
+
+def test_walk_phase_only_when_someone_waits_to_cross(town01, cache):
+    # Nobody walks: every walk phase is cut at once (the push-button is never pressed).
+    empty = _walk_runs(town01, cache, TrafficConfig(lights=True))
+    assert empty and max(empty) <= 2, empty
+    # With pedestrians some walk phases run their full length (at least 6 s).
+    busy = _walk_runs(town01, cache, TrafficConfig(lights=True, pedestrians=22))
+    assert max(busy) >= 6 * 30 * 0.98, busy
+    # Fixed signals: every walk phase runs its full length.
+    fixed = _walk_runs(town01, cache, TrafficConfig(lights=True, signals="fixed"))
+    short = [r for r in fixed if r < 6 * 30 * 0.98]
+    assert len(short) <= len(town01.junctions), fixed  # a junction may start mid-walk
+
+
 def test_light_for_lane(town01, cache):
     with Traffic.create(town01, TrafficConfig(lights=True), seed=0, cache=cache) as tr:
         for lt in tr.lights():

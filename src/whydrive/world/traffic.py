@@ -9,7 +9,13 @@ and runs Eclipse SUMO headless through libsumo, one SUMO step per 30 Hz physics 
   towns, every junction: the props are these lights). One approach is green at a time
   (green, yellow, all red), then the zebra crossings get their own walk phase while every
   approach is red, so no two conflicting movements are ever green together. Green and walk
-  times and each junction's offset are drawn by seed.
+  times and each junction's offset are drawn by seed. By default the programs are SUMO's
+  actuated ones (`TrafficConfig.signals`): SUMO's induction loops before each stop line
+  (which see the ego too) skip an approach nobody waits at and hold a green while cars keep
+  coming, up to the drawn length; the walk phase comes every cycle. "fixed" runs every
+  phase for its drawn length. (Every junction of the towns is signalised and T-junctions
+  serve one approach at a time, so fixed cycles of about 50 s keep a car waiting some 20 s
+  at each: `benchmarks/expert_traffic.py` compares the two.)
 - Other cars, which SUMO drives (Krauss car following, right of way, lights) on endless
   random walks over the roads. The ego car is whydrive's: `step` moves SUMO's copy of it to
   the pose whydrive gives (`vehicle.moveToXY`), so SUMO's cars and pedestrians react to it.
@@ -115,6 +121,13 @@ class TrafficConfig:
     # One approach at a time keeps a T-junction's cycle short enough (about 50 s) that a
     # car waits at most some 40 s.
     green_s: tuple[float, float] = (8.0, 15.0)
+    """Fixed signals: each green's length. Actuated: each green's longest (maxDur)."""
+    signals: str = "actuated"
+    """"actuated" (SUMO's gap-actuated control with phase skipping: an approach nobody
+    waits at is skipped, a green is held while cars keep coming, up to its maxDur) or
+    "fixed" (every phase its drawn length, every cycle)."""
+    min_green_s: float = 5.0
+    """Actuated signals: each green lasts at least this."""
     yellow_s: float = 3.0
     all_red_s: float = 1.0
     walk_s: tuple[float, float] = (6.0, 10.0)
@@ -133,7 +146,11 @@ class TrafficConfig:
             if not (isinstance(v, tuple) and len(v) == 2 and 0 < v[0] <= v[1]):
                 raise ValueError(f"TrafficConfig.{name} is {v!r}, expected (low, high) with "
                                  f"0 < low <= high")
-        for name in ("yellow_s", "all_red_s", "walk_clear_s", "parked_inset_m"):
+        if self.signals not in ("actuated", "fixed"):
+            raise ValueError(f"TrafficConfig.signals is {self.signals!r}, expected 'actuated' "
+                             f"or 'fixed'")
+        for name in ("yellow_s", "all_red_s", "walk_clear_s", "parked_inset_m",
+                     "min_green_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrafficConfig.{name} is {getattr(self, name)!r}, expected "
                                  f"a positive number")
@@ -171,6 +188,45 @@ PRESETS: dict[str, TrafficConfig] = {
     "light": TrafficConfig(cars=8, parked_cars=6, pedestrians=8, jaywalkers=1, lights=True),
     "busy": TrafficConfig(cars=24, parked_cars=16, pedestrians=22, jaywalkers=3, lights=True),
 }
+
+
+def _actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: bool
+                     ) -> list[tuple[float, str, float, float, tuple[int, ...]]]:
+    """SUMO's actuated program for one junction from its fixed one (per approach green,
+    yellow, all red; then walk and walk clearance): rows (duration, state, minDur, maxDur,
+    next phases). Rows 0..n-1 are the approaches' greens (min `min_green_s`, max the fixed
+    green's length), row n the walk phase (fixed length); then one yellow + all-red pair
+    per (green, next green). A green may go on to any approach later in the cycle, or to
+    the walk: SUMO picks the first with a car on its detector (skipping approaches nobody
+    waits at), the next in order when nobody waits anywhere. The walk comes every cycle,
+    so pedestrians wait at most one cycle; without crossings the cycle wraps round."""
+    n = (len(fixed) - (2 if walk else 0)) // 3
+    rows: list[list] = []
+    for i in range(n):
+        g, state = fixed[3 * i]
+        rows.append([g, state, min(cfg.min_green_s, g), g, ()])
+    if walk:
+        w, state = fixed[3 * n]
+        rows.append([w, state, w, w, ()])
+    all_red = "r" * len(fixed[0][1])
+
+    def transition(src: int, dst: int) -> int:
+        first = len(rows)
+        if src < n:
+            rows.append([cfg.yellow_s, fixed[3 * src + 1][1], cfg.yellow_s, cfg.yellow_s,
+                         (first + 1,)])
+            rows.append([cfg.all_red_s, all_red, cfg.all_red_s, cfg.all_red_s, (dst,)])
+        else:  # the walk's clearance: everyone red
+            rows.append([cfg.walk_clear_s, all_red, cfg.walk_clear_s, cfg.walk_clear_s,
+                         (dst,)])
+        return first
+
+    for i in range(n):
+        targets = list(range(i + 1, n)) + ([n] if walk else list(range(i)))
+        rows[i][4] = tuple(transition(i, m) for m in targets)
+    if walk:
+        rows[n][4] = tuple(transition(n, m) for m in range(n))
+    return [tuple(r) for r in rows]
 
 
 @dataclass(frozen=True, eq=False)
@@ -374,6 +430,8 @@ class Traffic:
         lights: list[Light] = []
         self._light_links: list[tuple[str, tuple[int, ...]]] = []
         self.cycles: dict[str, float] = {}
+        self._walk_phase: dict[str, int] = {}  # actuated: the walk phase's index
+        self._walk_skipped: set[str] = set()
         self.offsets: dict[str, float] = {}
         for jid in (j.id for j in self.town.junctions if j.id in net.signalised):
             links = api.trafficlight.getControlledLinks(jid)
@@ -417,18 +475,33 @@ class Traffic:
             if crossing_links:
                 phases.append((float(rng.uniform(*cfg.walk_s)), state(tuple(crossing_links))))
                 phases.append((cfg.walk_clear_s, state()))
+            fixed, n_approaches = phases, len(approaches)
             cycle = sum(d for d, _ in phases)
             offset = float(rng.uniform(0.0, cycle))
             self.cycles[jid], self.offsets[jid] = cycle, offset
-            logic = self._logic([(d * TIME_SCALE, s) for d, s in phases])
+            if cfg.signals == "actuated":
+                # Same draws as fixed signals (so a seed's other traffic is the same either
+                # way); the greens' drawn lengths become their maxDur.
+                phases = _actuated_phases(phases, cfg, bool(crossing_links))
+                logic = self._logic([(d * TIME_SCALE, s, mn * TIME_SCALE, mx * TIME_SCALE, nx)
+                                     for d, s, mn, mx, nx in phases], actuated=True)
+            else:
+                logic = self._logic([(d * TIME_SCALE, s) for d, s in phases])
             api.trafficlight.setProgramLogic(jid, logic)
-            # Start `offset` seconds into the cycle.
+            # Start `offset` seconds into the (fixed) cycle; actuated, in that slot's green
+            # for the rest of the slot.
             t, k = offset, 0
-            while t >= phases[k][0]:
-                t -= phases[k][0]
+            while t >= fixed[k][0]:
+                t -= fixed[k][0]
                 k += 1
+            left = fixed[k][0] - t
+            if cfg.signals == "actuated":
+                k = k // 3 if k < 3 * n_approaches else n_approaches
+                left = max(left, 1.0)
+                if crossing_links:
+                    self._walk_phase[jid] = n_approaches
             api.trafficlight.setPhase(jid, k)
-            api.trafficlight.setPhaseDuration(jid, (phases[k][0] - t) * TIME_SCALE)
+            api.trafficlight.setPhaseDuration(jid, left * TIME_SCALE)
         self._lights = tuple(lights)
         self._tls_ids = tuple(dict.fromkeys(j for j, _ in self._light_links))
         self._lights_of = {j: [k for k, (jj, _) in enumerate(self._light_links) if jj == j]
@@ -436,15 +509,19 @@ class Traffic:
         self._tls_next = dict.fromkeys(self._tls_ids, -1.0)
         self._tls_due = -1.0
 
-    def _logic(self, phases: list[tuple[float, str]]):
+    def _logic(self, phases: list[tuple], actuated: bool = False):
+        """A SUMO program from (duration, state) or, actuated, (duration, state, minDur,
+        maxDur, next phases) rows."""
+        rows = [p if len(p) == 5 else (p[0], p[1], p[0], p[0], ()) for p in phases]
+        kind = 3 if actuated else 0  # SUMO's TrafficLightType: STATIC 0, ACTUATED 3
         if self._backend == "libsumo":
             libsumo = _import_libsumo()
-            ph = [libsumo.TraCIPhase(d, s, d, d) for d, s in phases]
-            return libsumo.TraCILogic("whydrive", 0, 0, ph)
+            ph = [libsumo.TraCIPhase(d, s, mn, mx, tuple(nx)) for d, s, mn, mx, nx in rows]
+            return libsumo.TraCILogic("whydrive", kind, 0, ph)
         import traci
 
-        ph = [traci.trafficlight.Phase(d, s, d, d) for d, s in phases]
-        return traci.trafficlight.Logic("whydrive", 0, 0, ph)
+        ph = [traci.trafficlight.Phase(d, s, mn, mx, tuple(nx)) for d, s, mn, mx, nx in rows]
+        return traci.trafficlight.Logic("whydrive", kind, 0, ph)
 
     def lights(self) -> tuple[Light, ...]:
         """Every light of the town with its state now (one of LIGHT_STATES; empty without
@@ -461,6 +538,23 @@ class Traffic:
         for jid in self._tls_ids:
             if now < self._tls_next[jid]:
                 continue
+            walk = self._walk_phase.get(jid)
+            if walk is not None:
+                phase = tl.getPhase(jid)
+                if phase == walk and not self._walk_wanted(jid):
+                    # SUMO's pedestrian push-button (its TraCIPedCrossing tutorial): nobody
+                    # waits to cross, so the walk phase ends now, and with nobody on a
+                    # crossing its clearance too (next tick).
+                    tl.setPhaseDuration(jid, 0.0)
+                    self._tls_next[jid] = now
+                    self._walk_skipped.add(jid)
+                    continue
+                if jid in self._walk_skipped:
+                    self._walk_skipped.discard(jid)
+                    if phase > walk:
+                        tl.setPhaseDuration(jid, 0.0)
+                        self._tls_next[jid] = now
+                        continue
             state = tl.getRedYellowGreenState(jid)
             self._tls_next[jid] = tl.getNextSwitch(jid)
             for k in self._lights_of[jid]:
@@ -471,6 +565,19 @@ class Traffic:
         self._tls_due = min(self._tls_next.values())
         self._lights = tuple(lights)
         return self._lights
+
+    def _walk_wanted(self, jid: str) -> bool:
+        """Whether someone stands at one of the junction's crossings, about to use it (on
+        its walking area with a crossing next), or is on a crossing."""
+        person = self._api.person
+        walking_area, crossing = f":{jid}_w", f":{jid}_c"
+        for pid in self._ped_ids:
+            road = person.getRoadID(pid)
+            if road.startswith(crossing):
+                return True
+            if road.startswith(walking_area) and person.getNextEdge(pid).startswith(crossing):
+                return True
+        return False
 
     def light_for_lane(self, lane: LaneIndex) -> Light | None:
         """The light controlling `lane`: its approach's, for the approach lane and for the
@@ -772,6 +879,9 @@ class Traffic:
             self._step_jaywalkers()
         api.simulationStep()
         self.tick += 1
+        if self._walk_phase and self.tick * SUMO_DT + 1e-6 >= self._tls_due:
+            # The push-buttons work whether or not anyone reads the lights.
+            self.lights()
         if self.tick % _TOPUP_TICKS == 0:
             self._topup()
 

@@ -496,9 +496,14 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                          help="random (per episode) or a preset name"),
           video: bool = typer.Option(True, "--video/--no-video", help="write MP4s"),
           fps: int = typer.Option(30, "--fps", help="camera frames per second (30, 15, 10)"),
-          route_max_m: float = typer.Option(2000.0, "--route-max-m")) -> None:
-    """Record drives: camera video and frames at 30 frames/s, and every step's truth.
-    Rerunning the same command resumes an interrupted drive."""
+          route_max_m: float = typer.Option(2000.0, "--route-max-m"),
+          traffic: str = typer.Option("none", "--traffic",
+                                      help="none, light or busy: SUMO's cars, parked cars, "
+                                           "pedestrians and lights; frames then also record "
+                                           "the actors in view and the causes")) -> None:
+    """Record drives: camera video and frames at 30 frames/s, and every step's truth, the
+    car's longitudinal action and, where it stops, slows or starts, why (by intervention on
+    the driver's own policy). Rerunning the same command resumes an interrupted drive."""
     from whydrive.drivelog.record import (
         CAMERA_FPS,
         DEFAULT_AGENT,
@@ -517,6 +522,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         _fail(f"--fps is {fps}, expected one of {', '.join(map(str, CAMERA_FPS))} (a whole "
               f"number of 30 Hz physics ticks per frame)")
     _choice("--appearance", appearance, ("random", *PRESETS))
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     min_m = DriveConfig.route_min_m
     if route_max_m <= min_m:
         _fail(f"--route-max-m is {route_max_m}, expected more than the shortest route, "
@@ -528,7 +534,8 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         model = DEFAULT_AGENT
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
-                      appearance=appearance, video=video, fps=fps, route_max_m=route_max_m)
+                      appearance=appearance, video=video, fps=fps, route_max_m=route_max_m,
+                      traffic=traffic)
     try:
         result = record_drives(cfg, out, workers=workers)
     except ValueError as e:

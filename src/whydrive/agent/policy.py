@@ -118,8 +118,11 @@ class AgentDriver:
         self._age = 0
 
     def action(self, obs: np.ndarray) -> np.ndarray:
-        """The actor's action for a raw (unscaled) observation, without holding."""
-        x = th.as_tensor(np.asarray(obs, dtype=np.float32)) / self._divisors
+        """The actor's action for a raw (unscaled) observation, without holding. An agent
+        trained without traffic, in an env with traffic, is given the paper's state alone
+        (the hazard features follow it): it drives blind to the traffic."""
+        obs = np.asarray(obs, dtype=np.float32)[:len(self._divisors)]
+        x = th.as_tensor(obs) / self._divisors
         with th.no_grad():
             return self.actor(x[None]).numpy()[0].astype(np.float32)
 

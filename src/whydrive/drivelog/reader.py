@@ -103,6 +103,18 @@ class DriveLog:
             raise KeyError(f"{self.root}: no finished episode {episode}")
         return self._read_table(rec)
 
+    def actors(self, episode: int) -> pd.DataFrame:
+        """The actors each frame of an episode shows (drives in traffic; `ACTORS_SCHEMA`),
+        empty for a drive without traffic."""
+        from whydrive.drivelog.writer import ACTORS_SCHEMA
+
+        rec = next((r for r in self.episodes if r["episode"] == episode), None)
+        if rec is None:
+            raise KeyError(f"{self.root}: no finished episode {episode}")
+        if not rec.get("actors"):
+            return ACTORS_SCHEMA.empty_table().to_pandas()
+        return self._read_table({**rec, "data": rec["actors"]})
+
     def frames(self) -> pd.DataFrame:
         """All frames of all finished episodes, with the town and the episode outcome."""
         parts = []

@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from whydrive.config import EnvConfig, to_dict
 from whydrive.drivelog.writer import INFO_PATH, DriveLogWriter
 
@@ -57,6 +59,10 @@ class DriveConfig:
     video: bool = True
     route_min_m: float = 200.0
     route_max_m: float = 2000.0
+    traffic: str = "none"
+    """none, light or busy (`whydrive.world.traffic.PRESETS`): with traffic each frame's row
+    adds the lights, hazards and rules, every frame gets its actors table, and the frames
+    whose longitudinal action needs a reason get their causes (`whydrive.agent.causes`)."""
 
     def episode_seed(self, k: int) -> int:
         return self.seed * 1_000_003 + k
@@ -73,7 +79,8 @@ def agent_path(model: str) -> Path:
 
 
 def _env_config(cfg: DriveConfig) -> EnvConfig:
-    return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m)
+    return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
+                     traffic=cfg.traffic)
 
 
 def _make_policy(cfg: DriveConfig):
@@ -118,6 +125,8 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
         Appearance.preset(cfg.appearance)
     if cfg.driver not in ("agent", "expert"):
         raise ValueError(f"driver is {cfg.driver!r}, expected agent or expert")
+    if cfg.traffic not in ("none", "light", "busy"):
+        raise ValueError(f"traffic is {cfg.traffic!r}, expected none, light or busy")
     from whydrive.world.town import Town
 
     Town.named(cfg.town)
@@ -175,6 +184,7 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
     import torch
 
     torch.set_num_threads(1)
+    from whydrive.agent.causes import LongitudinalLabeller, probe_for
     from whydrive.env.town_env import TownDriveEnv
     from whydrive.sensors.appearance import Appearance
     from whydrive.sensors.camera import Camera
@@ -183,6 +193,8 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
     town = Town.named(cfg.town)
     env = TownDriveEnv(town, _env_config(cfg))
     policy, reset = _make_policy(cfg)(env.config)
+    probe = probe_for(policy)
+    labeller = LongitudinalLabeller(env.config.dt_s)
     writer = DriveLogWriter(Path(out), _info(cfg), jpeg_quality=cfg.jpeg_quality,
                             video=cfg.video)
     camera = None
@@ -202,13 +214,23 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
                                 seed=seed if cfg.appearance == "random" else 0)
             obs, info = env.reset(seed=seed)
             reset()
+            labeller.reset()
             writer.start_episode(k)
             reward, tick = 0.0, 0
             while True:
+                longitudinal = labeller.update(info["speed_mps"])
                 if tick % every == 0:
-                    frame = camera.render(info["x"], info["y"], info["yaw"])
-                    writer.add_frame(frame, {"tick": tick, "reward": reward,
-                                             **{f: info[f] for f in ROW_FIELDS}})
+                    row = {"tick": tick, "reward": reward, **{f: info[f] for f in ROW_FIELDS},
+                           **frame_causes(probe, obs, info, longitudinal, env.config)}
+                    if env.traffic is None:
+                        writer.add_frame(camera.render(info["x"], info["y"], info["yaw"]), row)
+                    else:
+                        tr = env.traffic
+                        cap = camera.capture(info["x"], info["y"], info["yaw"], tr.actors(),
+                                             tr.lights(), tr.crossings)
+                        row.update(traffic_row(info))
+                        writer.add_frame(cap.image, row,
+                                         actor_rows(cap.actors, info, tr.actors().colour))
                 action = policy(obs)
                 obs, reward, terminated, truncated, info = env.step(action)
                 tick += 1
@@ -228,6 +250,62 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
         writer.finalize()
         if camera is not None:
             camera.close()
+
+
+def frame_causes(probe, obs, info: dict, longitudinal: str, env_config: EnvConfig) -> dict:
+    """A frame's longitudinal action and, where it needs a reason (`EXPLAINED_ACTIONS`), its
+    cause by intervention on the driver's policy; else cause "none" and no effects."""
+    from whydrive.agent.causes import EXPLAINED_ACTIONS, HAZARDS, cause_actor, causes_of
+
+    row = {"longitudinal_action": longitudinal, "cause_asked": longitudinal in EXPLAINED_ACTIONS}
+    if row["cause_asked"]:
+        c = causes_of(probe, obs, env_config)
+        row.update(cause=c.cause, cause_actor_id=cause_actor(c.cause, info),
+                   cause_joint=c.joint, **{f"effect_{h}": c.effects[h] for h in HAZARDS})
+    else:
+        row.update(cause="none", cause_actor_id=-1, cause_joint=False,
+                   **{f"effect_{h}": 0.0 for h in HAZARDS})
+    return row
+
+
+def traffic_row(info: dict) -> dict:
+    """The traffic's part of a frame's row: the ego's light, the nearest hazard of each kind
+    (distance m, -1 when none; its actor row, -1) and the rules so far."""
+    def near(key: str, dist: str) -> tuple[float, int]:
+        h = info.get(key)
+        return (float(h[dist]), int(h["id"])) if h else (-1.0, -1)
+
+    lead_m, lead_id = near("lead_car", "gap_m")
+    ped_m, ped_id = near("pedestrian", "distance_m")
+    walker_m, walker_id = near("walker", "distance_m")
+    parked_m, parked_id = near("parked_car", "gap_m")
+    return {"light_state": info["light_state"], "light_id": int(info["light_id"]),
+            "stop_line_m": float(info["stop_line_m"]), "lead_gap_m": lead_m,
+            "lead_id": lead_id, "pedestrian_m": ped_m, "pedestrian_id": ped_id,
+            "walker_m": walker_m, "walker_id": walker_id, "parked_m": parked_m,
+            "parked_id": parked_id, "collision_with": info["collision_with"],
+            "red_light_violation": bool(info["red_light_violation"]),
+            "red_light_violations": int(info["red_light_violations"]),
+            "speed_limit_mps": float(info["speed_limit_mps"]),
+            "lateral_accel_mps2": float(info["lateral_accel_mps2"])}
+
+
+def actor_rows(boxes, info: dict, colours) -> list[dict]:
+    """The actors a frame shows (their box in the frame), for the episode's actors table;
+    `colours`: each actor's colour index (`Actors.colour`)."""
+    a = info["actors"]
+    rows = []
+    for i in np.flatnonzero(boxes.in_view & np.asarray(a["active"])).tolist():
+        x0, y0, x1, y1 = (float(v) for v in boxes.box[i])
+        rows.append({"actor": int(a["id"][i]), "kind": a["kind"][i],
+                     "colour": int(colours[i]),
+                     "x0": x0, "y0": y0, "x1": x1, "y1": y1,
+                     "box_px": int(boxes.box_px[i]), "visible_px": int(boxes.visible_px[i]),
+                     "visible": float(boxes.visible[i]),
+                     "distance_m": float(boxes.distance_m[i]), "x_m": float(a["x"][i]),
+                     "y_m": float(a["y"][i]), "yaw_rad": float(a["yaw"][i]),
+                     "speed_mps": float(a["speed"][i])})
+    return rows
 
 
 def _info(cfg: DriveConfig) -> dict:

@@ -5,6 +5,7 @@ Layout of a drive log directory (paths are the templates below):
     meta/info.json                      format version, town, seed, driver, config
     meta/episodes/episode_000007.json   written last, when an episode is complete
     data/episode_000007.parquet         one row per frame: time, pose, action, truth
+    data/actors_000007.parquet          in traffic: one row per frame and actor in view
     videos/episode_000007.mp4           H.264, 30 frames/s
     frames/episode_000007/000123.jpg
 
@@ -33,9 +34,24 @@ DRIVELOG_VERSION = 1
 INFO_PATH = "meta/info.json"
 EPISODE_META_PATH = "meta/episodes/episode_{episode:06d}.json"
 EPISODE_DATA_PATH = "data/episode_{episode:06d}.parquet"
+EPISODE_ACTORS_PATH = "data/actors_{episode:06d}.parquet"
+"""Drives in traffic: one row per (frame, actor in the camera's view)."""
 EPISODE_VIDEO_PATH = "videos/episode_{episode:06d}.mp4"
 EPISODE_FRAMES_DIR = "frames/episode_{episode:06d}"
 FRAME_NAME = "{frame:06d}.jpg"
+
+
+ACTORS_SCHEMA = pa.schema([
+    ("episode", pa.int32()), ("frame", pa.int32()), ("actor", pa.int32()),
+    ("kind", pa.string()), ("colour", pa.int32()),
+    ("x0", pa.float32()), ("y0", pa.float32()), ("x1", pa.float32()), ("y1", pa.float32()),
+    ("box_px", pa.int32()), ("visible_px", pa.int32()), ("visible", pa.float32()),
+    ("distance_m", pa.float32()), ("x_m", pa.float32()), ("y_m", pa.float32()),
+    ("yaw_rad", pa.float32()), ("speed_mps", pa.float32()),
+])
+"""The actors table: `actor` is the row in `Actors`; the box is in frame pixels (x right, y
+down) as `ActorBoxes` gives it; x_m, y_m, yaw_rad are in the car's frame (x forward, y
+left)."""
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -58,6 +74,7 @@ class DriveLogWriter:
         self.video = video
         self._episode: int | None = None
         self._rows: list[dict] = []
+        self._actor_rows: list[dict] | None = None
         self._video_writer = None
 
     @classmethod
@@ -86,11 +103,12 @@ class DriveLogWriter:
         """Begin an episode, clearing what an interrupted earlier attempt left of it."""
         self._episode = episode
         self._rows = []
+        self._actor_rows = None
         frames_dir = self.root / EPISODE_FRAMES_DIR.format(episode=episode)
         if frames_dir.exists():
             shutil.rmtree(frames_dir)
         frames_dir.mkdir(parents=True)
-        for tmpl in (EPISODE_DATA_PATH, EPISODE_VIDEO_PATH):
+        for tmpl in (EPISODE_DATA_PATH, EPISODE_VIDEO_PATH, EPISODE_ACTORS_PATH):
             (self.root / tmpl.format(episode=episode)).unlink(missing_ok=True)
         if self.video:
             vpath = self.root / EPISODE_VIDEO_PATH.format(episode=episode)
@@ -98,8 +116,11 @@ class DriveLogWriter:
             self._video_path = vpath
             self._video_writer = None  # opened at the first frame, when its size is known
 
-    def add_frame(self, frame: np.ndarray, row: dict) -> None:
-        """Append one camera frame (H, W, 3 uint8) and its table row."""
+    def add_frame(self, frame: np.ndarray, row: dict, actors: list[dict] | None = None
+                  ) -> None:
+        """Append one camera frame (H, W, 3 uint8) and its table row; in traffic, the
+        actors it shows (rows of the episode's actors table, given for every frame, empty
+        or not, once given for one)."""
         if self._episode is None:
             raise RuntimeError("add_frame before start_episode")
         k = len(self._rows)
@@ -118,6 +139,11 @@ class DriveLogWriter:
                 self._video_writer.send(None)
             self._video_writer.send(np.ascontiguousarray(frame))
         self._rows.append({"episode": self._episode, "frame": k, "image": rel, **row})
+        if actors is not None:
+            if self._actor_rows is None:
+                self._actor_rows = []
+            self._actor_rows.extend({"episode": self._episode, "frame": k, **a}
+                                    for a in actors)
 
     def save_episode(self, summary: dict) -> dict:
         """Close the episode: table, video, then the episode record that makes it visible."""
@@ -133,8 +159,15 @@ class DriveLogWriter:
         tmp = data_path.with_suffix(".parquet.tmp")
         pq.write_table(table, tmp)
         os.replace(tmp, data_path)
+        actors_rel = None
+        if self._actor_rows is not None:
+            actors_rel = EPISODE_ACTORS_PATH.format(episode=ep)
+            path = self.root / actors_rel
+            tmp = path.with_suffix(".parquet.tmp")
+            pq.write_table(pa.Table.from_pylist(self._actor_rows, schema=ACTORS_SCHEMA), tmp)
+            os.replace(tmp, path)
         record = {"episode": ep, "frames": len(self._rows),
-                  "data": EPISODE_DATA_PATH.format(episode=ep),
+                  "data": EPISODE_DATA_PATH.format(episode=ep), "actors": actors_rel,
                   "video": EPISODE_VIDEO_PATH.format(episode=ep) if self.video else None,
                   "frames_dir": EPISODE_FRAMES_DIR.format(episode=ep), **summary}
         write_json_atomic(self.root / EPISODE_META_PATH.format(episode=ep), record)

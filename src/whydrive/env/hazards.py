@@ -405,6 +405,8 @@ class RouteHazards:
             "actors": {**self._const, "active": a.active.copy(), "x": w.real, "y": w.imag,
                        "yaw": rel_yaw, "speed": a.speed.copy()},
             "light_state": state,
+            "light_id": (self.stops[self._next].light if self._next < len(self.stops)
+                         else -1),
             "stop_line_m": float(dist) if dist != math.inf else -1.0,
             "lead_car": self.lead,
             "pedestrian": self.pedestrian,

@@ -399,9 +399,8 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
     if driver == "expert":
         from whydrive.agent.expert import expert_policy as make_policy
     else:
+        # An agent trained without traffic reads the paper's state alone (AgentDriver).
         make_policy = _agent(model or _default_agent())
-        if traffic != "none":
-            make_policy = _paper_state_only(make_policy)
     from rich.progress import Progress
 
     with Progress(transient=True, disable=as_json) as prog:
@@ -416,18 +415,6 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
     typer.echo(json.dumps(result))
 
 
-def _paper_state_only(make_policy):
-    """An agent trained on the paper's state, in an env whose observation adds the hazard
-    features: it is given the paper's state alone (so it drives blind to the traffic)."""
-
-    def make(env_config):
-        policy, reset = make_policy(env_config)
-        n = 3 + 2 * env_config.n_waypoints
-        return (lambda obs: policy(obs[:n])), reset
-
-    return make
-
-
 # ---- agent --------------------------------------------------------------------------------
 
 
@@ -437,7 +424,26 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                 seed: int = typer.Option(0, "--seed"),
                 out: Path = typer.Option(Path("runs/agent"), "--out"),
                 resume: bool = typer.Option(False, "--resume",
-                                            help="continue from the checkpoint in --out")) -> None:
+                                            help="continue from the checkpoint in --out"),
+                traffic: str = typer.Option("none", "--traffic",
+                                            help="none, light or busy: train in traffic "
+                                                 "(the observation adds the hazards)"),
+                init: Path = typer.Option(None, "--init",
+                                          help="agent directory to start from (its weights "
+                                               "for the paper's state)"),
+                learning_starts: int = typer.Option(None, "--learning-starts",
+                                                    help="random warm-up steps (default "
+                                                         "1000; 0 with --init or demos)"),
+                demo_steps: int = typer.Option(0, "--demo-steps",
+                                               help="expert steps put in the replay buffer "
+                                                    "first (DDPG from demonstrations)"),
+                bc_steps: int = typer.Option(0, "--bc-steps",
+                                             help="actor steps fitting the demonstrations"),
+                critic_warmup_steps: int = typer.Option(0, "--critic-warmup-steps",
+                                                        help="critic-only steps on the "
+                                                             "demonstrations"),
+                noise_sigma: float = typer.Option(0.2, "--noise-sigma",
+                                                  help="exploration noise std")) -> None:
     """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
     from whydrive.agent.train import (
         AGENT_JSON,
@@ -462,8 +468,21 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if not resume and out.is_dir() and any(out.iterdir()):
         _fail(f"--out {out}: holds files but no training run; expected a new or empty "
               f"directory")
+    _choice("--traffic", traffic, ("none", "light", "busy"))
+    if init is not None:
+        _agent(init)  # refuses anything that is not an agent directory, in one line
+    starts = learning_starts if learning_starts is not None else (
+        0 if init or demo_steps else 1000)
+    _at_least("--learning-starts", starts, 0)
+    for flag, v in (("--demo-steps", demo_steps), ("--bc-steps", bc_steps),
+                    ("--critic-warmup-steps", critic_warmup_steps)):
+        _at_least(flag, v, 0)
     try:
-        config = AgentConfig(town=town, episodes=episodes, seed=seed)
+        config = AgentConfig(town=town, episodes=episodes, seed=seed, traffic=traffic,
+                             init_from=str(init) if init else None, learning_starts=starts,
+                             demo_steps=demo_steps, bc_steps=bc_steps,
+                             critic_warmup_steps=critic_warmup_steps,
+                             noise_sigma=noise_sigma)
     except ValueError as e:
         _fail(str(e))
     # A run that wrote a checkpoint is kept, failed or not: it can be resumed.

@@ -83,10 +83,17 @@ class EnvConfig:
     (a SUMO subprocess, any number) or "auto" (libsumo while no other simulation holds it)."""
     speed_limit_kmh: float = 30.0
     """In traffic: the town's speed limit, which every speed sign shows."""
-    speeding_penalty: float = 1.0
-    """In traffic: reward taken per physics tick and m/s over the speed limit."""
+    speeding_penalty: float = 2.0
+    """In traffic: reward taken per physics tick and m/s over the speed limit. Above 1 so that
+    speeding pays less than keeping the limit (the paper's reward earns |v| per tick: a
+    penalty of 1 would leave it flat above the limit)."""
     red_light_penalty: float = 100.0
-    """In traffic: reward taken once for each stop line crossed on red (the episode goes on)."""
+    """In traffic: reward taken once for each stop line crossed on red (the episode goes on,
+    unless `red_light_ends_episode`)."""
+    red_light_ends_episode: bool = False
+    """In traffic: crossing a stop line on red ends the episode with the collision's -200
+    instead (outcome "red_light"). The agent trains so: a -100 once is less than the reward
+    of not waiting (some 8 per tick for 20 s), and it would learn to run the lights."""
     tyre_lateral_accel_mps2: float = 6.0
     """In traffic: the tyres hold no more lateral acceleration than this; steering beyond it
     is cut to it (the car runs wide), so an 8.25 m junction turn tops out near 7 m/s."""

@@ -50,7 +50,7 @@ A run directory holds (each file written to a temporary name, then renamed):
   train_state.pkl     episode counter and every RNG state, for `resume`
   episodes.csv        one row per episode (a `#` header line names format version and seed)
   learning_curve.png  episode reward against episode with a moving average
-Ctrl-C writes a checkpoint (then raises `TrainingInterrupted`); so does every
+Ctrl-C or SIGTERM writes a checkpoint (then raises `TrainingInterrupted`); so does every
 `checkpoint_every` episodes; `resume=True` continues from the last one.
 """
 
@@ -148,8 +148,37 @@ class AgentConfig:
     """Episodes between checkpoints (one is also written on Ctrl-C and at the end)."""
     torch_threads: int = 1
     """Torch intra-op threads while training (small networks: one thread is fastest)."""
+    traffic: str = "none"
+    """Traffic preset of the training town (none, light, busy). In traffic the observation
+    adds the hazard features and crossing a stop line on red ends the episode (-200, as a
+    collision; `EnvConfig.red_light_ends_episode`). Not the paper's (its towns are empty)."""
+    demo_steps: int = 0
+    """Agent steps of the expert driver (`whydrive.agent.expert`) put into the replay buffer
+    before training, as DDPG from demonstrations does (Vecerik et al. 2017): in traffic,
+    where exploration noise alone rarely finds out that a red light means waiting. Not the
+    paper's."""
+    bc_steps: int = 0
+    """Gradient steps fitting the actor to the demonstrations' actions (mean squared error,
+    batch 256) before training: the actor starts out driving like the expert (Nair et al.
+    2018's demonstration loss, applied up front). Not the paper's."""
+    critic_warmup_steps: int = 0
+    """Gradient steps of the critic alone on the demonstrations before training (its
+    targets follow at tau 0.05), so that the first actor updates follow a critic that has
+    seen what the expert's driving earns. Not the paper's."""
+    init_from: str | None = None
+    """An agent directory to start from (e.g. models/agent-town01, trained without traffic):
+    its weights for the paper's state are copied, those of the new hazard inputs start at 0,
+    so the agent begins driving as that one did and learns what the traffic asks. Not the
+    paper's."""
 
     def __post_init__(self) -> None:
+        for name in ("demo_steps", "bc_steps", "critic_warmup_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"AgentConfig.{name} must be a whole number >= 0, got {v!r}")
+        if (self.bc_steps or self.critic_warmup_steps) and not self.demo_steps:
+            raise ValueError("AgentConfig.bc_steps and critic_warmup_steps need demonstrations "
+                             "(demo_steps > 0)")
         positive = ("episodes", "actor_lr", "critic_lr", "tau", "buffer_size", "batch_size",
                     "action_repeat", "reward_scale", "route_min_m", "checkpoint_every",
                     "torch_threads", "gradient_steps")
@@ -167,11 +196,16 @@ class AgentConfig:
         if not self.net_arch or any(int(w) < 1 for w in self.net_arch):
             raise ValueError(f"AgentConfig.net_arch must list positive widths, got "
                              f"{self.net_arch!r}")
+        if self.traffic not in ("none", "light", "busy"):
+            raise ValueError(f"AgentConfig.traffic is {self.traffic!r}, expected none, light "
+                             f"or busy")
 
     def env_config(self) -> EnvConfig:
-        """The training env: default EnvConfig but for the action repeat and route range."""
+        """The training env: default EnvConfig but for the action repeat, route range and
+        traffic."""
         return EnvConfig(action_repeat=self.action_repeat, route_min_m=self.route_min_m,
-                         route_max_m=self.route_max_m)
+                         route_max_m=self.route_max_m, traffic=self.traffic,
+                         red_light_ends_episode=self.traffic != "none")
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -393,6 +427,109 @@ def _new_model(config: AgentConfig, env: RewardScale) -> TwoRateDDPG:
     )
 
 
+def warm_start(model: TwoRateDDPG, init_dir: str | Path) -> None:
+    """Copy a trained agent's weights into `model`, whose observation may be longer (the
+    hazard features after the paper's state): the first layer's weights for the inputs both
+    share are copied, for the new inputs set to 0 (the critic's action inputs, which follow
+    the observation, move along); every other layer is copied as it is."""
+    init_dir = Path(init_dir)
+    src = TwoRateDDPG.load(init_dir / MODEL_ZIP, device="cpu", buffer_size=1)
+    n_old = src.observation_space.shape[0]
+    n_new = model.observation_space.shape[0]
+    if n_new < n_old:
+        raise ValueError(f"{init_dir}: the agent observes {n_old} numbers, more than the "
+                         f"{n_new} of this training env")
+    for name in ("actor", "actor_target", "critic", "critic_target"):
+        dst_sd = getattr(model.policy, name).state_dict()
+        src_sd = getattr(src.policy, name).state_dict()
+        if set(dst_sd) != set(src_sd):
+            raise ValueError(f"{init_dir}: its {name} has other layers than this config's "
+                             f"(net_arch must match)")
+        out = {}
+        for key, w in dst_sd.items():
+            v = src_sd[key]
+            if v.shape == w.shape:
+                out[key] = v.clone()
+                continue
+            if v.dim() != 2 or v.shape[0] != w.shape[0] or \
+                    w.shape[1] - v.shape[1] != n_new - n_old:
+                raise ValueError(f"{init_dir}: its {name} layer {key} is {tuple(v.shape)}, "
+                                 f"this config's {tuple(w.shape)} (net_arch must match)")
+            new = th.zeros_like(w)
+            new[:, :n_old] = v[:, :n_old]
+            new[:, n_new:] = v[:, n_old:]  # the critic's action inputs
+            out[key] = new
+        getattr(model.policy, name).load_state_dict(out)
+
+
+def collect_demonstrations(env: RewardScale, model: TwoRateDDPG, steps: int
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Drive the expert in the training env (its own routes, drawn from the env's RNG) for
+    `steps` agent steps; every transition goes into the model's replay buffer as training
+    transitions do. Returns the (scaled) observations and the expert's actions."""
+    from whydrive.agent.expert import ExpertDriver
+
+    base: TownDriveEnv = env.unwrapped
+    expert = ExpertDriver(base.config)
+    divisors = ObservationScaling.for_env(base.config).divisors()
+    buffer = model.replay_buffer
+    observations, actions = [], []
+    done = True
+    obs = None
+    for _ in range(steps):
+        if done:
+            obs, _ = env.reset()
+            expert.reset()
+        action = expert.act(obs * divisors).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs[None], next_obs[None], action[None], np.array([reward]),
+                   np.array([terminated or truncated]),
+                   [{"TimeLimit.truncated": truncated and not terminated}])
+        observations.append(obs)
+        actions.append(action)
+        obs, done = next_obs, terminated or truncated
+    return np.array(observations), np.array(actions)
+
+
+def pretrain_on_demonstrations(model: TwoRateDDPG, observations: np.ndarray,
+                               actions: np.ndarray, bc_steps: int, critic_steps: int,
+                               rng: np.random.Generator, batch: int = 256) -> dict:
+    """Fit the actor to the demonstrations (`bc_steps`), then the critic alone to the replay
+    buffer under that actor (`critic_steps`); targets are copied at the end. Returns the
+    last losses."""
+    import torch.nn.functional as F
+    from stable_baselines3.common.utils import polyak_update
+
+    out = {}
+    if bc_steps:
+        opt = th.optim.Adam(model.actor.parameters(), lr=1e-3)
+        obs_t, act_t = th.as_tensor(observations), th.as_tensor(actions)
+        for _ in range(bc_steps):
+            idx = th.as_tensor(rng.integers(len(obs_t), size=batch))
+            loss = F.mse_loss(model.actor(obs_t[idx]), act_t[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        out["bc_loss"] = float(loss.detach())
+        model.actor_target.load_state_dict(model.actor.state_dict())
+    for _ in range(critic_steps):
+        d = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
+        with th.no_grad():
+            q_next = th.cat(model.critic_target(d.next_observations,
+                                                model.actor_target(d.next_observations)),
+                            dim=1).min(dim=1, keepdim=True)[0]
+            target = d.rewards + (1 - d.dones) * model.gamma * q_next
+        loss = sum(F.mse_loss(q, target) for q in model.critic(d.observations, d.actions))
+        model.critic.optimizer.zero_grad()
+        loss.backward()
+        model.critic.optimizer.step()
+        polyak_update(model.critic.parameters(), model.critic_target.parameters(), 0.05)
+        out["critic_loss"] = float(loss.detach())
+    if critic_steps:
+        model.critic_target.load_state_dict(model.critic.state_dict())
+    return out
+
+
 def train_agent(config: AgentConfig, out_dir: str | Path, resume: bool = False,
                 progress: bool = True) -> Path:
     """Train DDPG for `config.episodes` episodes on random routes; return the run directory.
@@ -413,10 +550,22 @@ def train_agent(config: AgentConfig, out_dir: str | Path, resume: bool = False,
     threads = th.get_num_threads()
     th.set_num_threads(config.torch_threads)
     th.set_flush_denormal(True)
+    # SIGTERM (a scheduler's stop, `kill`; background jobs ignore Ctrl-C) checkpoints as
+    # Ctrl-C does.
+    import signal
+    import threading
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _stop) if main else None
     try:
         return _train(config, out_dir, resume, progress)
     finally:
         th.set_num_threads(threads)
+        if main:
+            signal.signal(signal.SIGTERM, old_term)
 
 
 def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path:
@@ -447,9 +596,19 @@ def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path
         _start_csv(out_dir / EPISODES_CSV, config, keep_rows=prog.episodes_done)
     else:
         model = _new_model(config, env)
+        if config.init_from:
+            warm_start(model, config.init_from)
         prog = _Progress()
         explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 1]))
         base_env.np_random, _ = seeding.np_random(config.seed)  # what reset(seed=) does
+        if config.demo_steps:
+            t_demo = time.perf_counter()
+            demo_obs, demo_act = collect_demonstrations(env, model, config.demo_steps)
+            pretrain_on_demonstrations(
+                model, demo_obs, demo_act, config.bc_steps, config.critic_warmup_steps,
+                np.random.default_rng(np.random.SeedSequence([config.seed, 2])))
+            # Set-up time counts as training time.
+            prog.wall_s = time.perf_counter() - t_demo
         prog.episode_start_rng = copy.deepcopy(base_env.np_random.bit_generator.state)
         _start_csv(out_dir / EPISODES_CSV, config, keep_rows=0)
     model.set_logger(configure(None, [""]))
@@ -482,7 +641,7 @@ def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path
                 steps += 1
                 scaled_return += reward
                 obs = next_obs
-                if prog.env_steps > starts:
+                if prog.env_steps > max(starts, config.batch_size):
                     model.num_timesteps = prog.env_steps
                     model.train(gradient_steps=config.gradient_steps,
                                 batch_size=config.batch_size)

@@ -35,7 +35,7 @@ WAYPOINT_Y_SCALE_M = 15.0
 town road lies ~30 m to the side, a waypoint in a straight lane within a metre)."""
 
 TERMINAL_REWARD = {"departure": DEPARTURE_REWARD, "collision": COLLISION_REWARD,
-                   "goal": GOAL_REWARD}
+                   "goal": GOAL_REWARD, "red_light": COLLISION_REWARD}
 
 
 @dataclass(frozen=True)
@@ -49,18 +49,28 @@ class ObservationScaling:
     waypoint_x_m: float
     waypoint_y_m: float
     n_waypoints: int
+    n_hazard: int = 0
+    """In traffic: the hazard features after the waypoints (`whydrive.env.hazards`), already
+    scaled to [-1, 1] by the env (divisor 1)."""
 
     @classmethod
     def for_env(cls, config: EnvConfig) -> ObservationScaling:
+        from whydrive.env.hazards import N_HAZARD
+
         return cls(speed_mps=config.max_speed_mps, offset_m=config.departure_offset_m,
                    heading_rad=HEADING_SCALE_RAD,
                    waypoint_x_m=config.n_waypoints * config.waypoint_spacing_m,
-                   waypoint_y_m=WAYPOINT_Y_SCALE_M, n_waypoints=config.n_waypoints)
+                   waypoint_y_m=WAYPOINT_Y_SCALE_M, n_waypoints=config.n_waypoints,
+                   n_hazard=N_HAZARD if config.has_traffic else 0)
+
+    @property
+    def size(self) -> int:
+        return 3 + 2 * self.n_waypoints + self.n_hazard
 
     def divisors(self) -> np.ndarray:
         head = [self.speed_mps, self.offset_m, self.heading_rad]
         wp = [self.waypoint_x_m, self.waypoint_y_m] * self.n_waypoints
-        return np.array(head + wp, dtype=np.float32)
+        return np.array(head + wp + [1.0] * self.n_hazard, dtype=np.float32)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """The scaled observation (float32, same shape; works on a batch too)."""
@@ -73,9 +83,9 @@ class ObservationScale(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, scaling: ObservationScaling) -> None:
         super().__init__(env)
         n = env.observation_space.shape[0]
-        if n != 3 + 2 * scaling.n_waypoints:
+        if n != scaling.size:
             raise ValueError(f"ObservationScale: the env observes {n} numbers, the scaling "
-                             f"expects {3 + 2 * scaling.n_waypoints} (3 + 2 x n_waypoints)")
+                             f"expects {scaling.size} (3 + 2 x n_waypoints + n_hazard)")
         self.scaling = scaling
         div = scaling.divisors()
         space = env.observation_space

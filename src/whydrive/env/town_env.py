@@ -62,6 +62,8 @@ GOAL_TOLERANCE_M = 1.0
 BRANCHES = ("straight", "left", "right")
 KEEP_CLEAR_M = 20.0
 """In traffic, no car (moving or parked) starts within this of the ego's start."""
+START_CLEAR_M = 15.0
+"""In traffic a route starts at least this far past a junction and before the next one."""
 STOPPED_MPS = 0.1
 """Below this speed the car counts as stopped (`time_stopped_s`)."""
 
@@ -122,6 +124,16 @@ class TownDriveEnv(gym.Env):
         route = options.get("route")
         if route is None:
             route = Route.random(self.town, self.np_random, cfg.route_min_m, cfg.route_max_m)
+            if self._traffic_cfg is not None:
+                # In traffic the car enters the town mid-block, as SUMO's cars do: not on a
+                # junction's far zebra nor just before a stop line, where the lights and
+                # the people crossing would not have reckoned with it.
+                for _ in range(50):
+                    ahead = float(route.junction_ahead_m[0])
+                    if route.start_s >= START_CLEAR_M and (ahead < 0 or ahead > START_CLEAR_M):
+                        break
+                    route = Route.random(self.town, self.np_random, cfg.route_min_m,
+                                         cfg.route_max_m)
         self.route = route
         self._sides = self.props.along(route)
         speed = float(options.get("speed", self.np_random.uniform(*cfg.start_speed_mps)))
@@ -284,7 +296,11 @@ class TownDriveEnv(gym.Env):
             if red:
                 self._red_light = True
                 self.red_light_violations += 1
-                reward -= cfg.red_light_penalty
+                if cfg.red_light_ends_episode and not terminated:
+                    reward += COLLISION_REWARD
+                    self.outcome, terminated = "red_light", True
+                else:
+                    reward -= cfg.red_light_penalty
             if v > limit:
                 reward -= cfg.speeding_penalty * (v - limit)
                 self.speed_limit_excess_s += dt

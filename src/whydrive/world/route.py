@@ -87,6 +87,8 @@ class Route:
     def __init__(self, town: Town, lanes: list[Lane], start_s: float, goal_s: float) -> None:
         self.town = town
         self.lanes = lanes
+        self.start_s = start_s
+        """Where the route starts along its first lane (m)."""
         xs, ys, hs, ks, ms, li = [], [], [], [], [], []
         for i, lane in enumerate(lanes):
             a = start_s if i == 0 else 0.0

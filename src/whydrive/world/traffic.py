@@ -96,6 +96,8 @@ CAR_BODIES = ((4.2, 1.75), (4.5, 1.8), (4.8, 1.85), (5.1, 1.95))
 EGO_LENGTH_M, EGO_WIDTH_M = 5.0, 2.0  # highway-env's Vehicle
 PEDESTRIAN_LENGTH_M, PEDESTRIAN_WIDTH_M = 0.3, 0.5
 
+_PED_LOOK_S = 0.6
+_PED_CLEAR_M = 0.5  # the pedestrian's half width and a margin
 _EGO_MATCH_M = 10.0  # SUMO's lane search around the ego: small, since it is most of the cost
 _TOPUP_TICKS = 30  # routes and walks are extended once a second, long before they run out
 _WALK_EDGES = 40
@@ -130,6 +132,10 @@ class TrafficConfig:
     """Actuated signals: each green lasts at least this."""
     yellow_s: float = 3.0
     all_red_s: float = 1.0
+    walk_all_red_s: float = 4.0
+    """All red between the last car green and the walk phase: with the yellow, 7 s for a car
+    that entered at the end of the green to clear the junction and the zebra beyond it
+    before anyone starts across (SUMO's pedestrians do not see the ego in their way)."""
     walk_s: tuple[float, float] = (6.0, 10.0)
     walk_clear_s: float = 3.0
     pedestrian_speed: tuple[float, float] = (1.0, 1.8)
@@ -150,7 +156,7 @@ class TrafficConfig:
             raise ValueError(f"TrafficConfig.signals is {self.signals!r}, expected 'actuated' "
                              f"or 'fixed'")
         for name in ("yellow_s", "all_red_s", "walk_clear_s", "parked_inset_m",
-                     "min_green_s"):
+                     "min_green_s", "walk_all_red_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrafficConfig.{name} is {getattr(self, name)!r}, expected "
                                  f"a positive number")
@@ -215,7 +221,8 @@ def _actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: b
         if src < n:
             rows.append([cfg.yellow_s, fixed[3 * src + 1][1], cfg.yellow_s, cfg.yellow_s,
                          (first + 1,)])
-            rows.append([cfg.all_red_s, all_red, cfg.all_red_s, cfg.all_red_s, (dst,)])
+            red = cfg.walk_all_red_s if walk and dst == n else cfg.all_red_s
+            rows.append([red, all_red, red, red, (dst,)])
         else:  # the walk's clearance: everyone red
             rows.append([cfg.walk_clear_s, all_red, cfg.walk_clear_s, cfg.walk_clear_s,
                          (dst,)])
@@ -301,6 +308,8 @@ class Traffic:
         self._actors["id"] = np.arange(cfg.n_actors)
         self._car_ids: list[str] = []
         self._ped_ids: list[str] = []
+        self._ped_speed: list[float] = []
+        self._ped_held: set[int] = set()
         self._jay: JaywalkerSet | list = []
         self._lights: tuple[Light, ...] = ()
         self._lights_tick = -1
@@ -473,6 +482,7 @@ class Traffic:
                 for c in a.connectors:
                     self._light_of_lane.setdefault(c, len(lights) - 1)
             if crossing_links:
+                phases[-1] = (cfg.walk_all_red_s, phases[-1][1])
                 phases.append((float(rng.uniform(*cfg.walk_s)), state(tuple(crossing_links))))
                 phases.append((cfg.walk_clear_s, state()))
             fixed, n_approaches = phases, len(approaches)
@@ -723,6 +733,8 @@ class Traffic:
     def _add_pedestrians(self, rng: np.random.Generator) -> None:
         cfg, api, net = self.cfg, self._api, self.net
         self._ped_ids: list[str] = []
+        self._ped_speed: list[float] = []
+        self._ped_held: set[int] = set()
         self._ped_dest: list[tuple[str, float]] = []
         base = self._ped_base = cfg.cars + cfg.parked_cars
         a = self._actors
@@ -733,7 +745,9 @@ class Traffic:
             pos = float(rng.uniform(1.0, max(length - 1.0, 1.5)))
             pid = f"ped{n}"
             api.person.add(pid, e, pos, typeID="ped")
-            api.person.setSpeed(pid, float(rng.uniform(*cfg.pedestrian_speed)) / TIME_SCALE)
+            speed = float(rng.uniform(*cfg.pedestrian_speed)) / TIME_SCALE
+            api.person.setSpeed(pid, speed)
+            self._ped_speed.append(speed)
             self._ped_ids.append(pid)
             self._ped_dest.append((e, pos))
             self._append_walk(n)
@@ -769,6 +783,36 @@ class Traffic:
         raise RuntimeError(f"town {self.town.name!r}: SUMO finds no walk from {frm}")
 
     # ---- jaywalkers -----------------------------------------------------------------------
+
+    def _hold_pedestrians(self, x: float, y: float, yaw: float) -> None:
+        """SUMO's pedestrians do not see the ego (it is moved, not driven, so their model
+        does not reckon with it where their walking areas meet the road): one about to walk
+        into its side or back within `_PED_LOOK_S` stands still until the way is clear. One
+        ahead of its front bumper walks on, since the ego waits for them."""
+        # The poses read last tick (the env reads them every tick) do: 33 ms stale against a
+        # 0.6 s look-ahead. Read now only when nobody has.
+        a = self._last if self._actors_tick >= self.tick - 1 else self.actors()
+        base, n = self._ped_base, len(self._ped_ids)
+        px, py = a.x[base:base + n], a.y[base:base + n]
+        near = np.flatnonzero(np.abs(px - x) + np.abs(py - y) < 8.0).tolist()
+        hold = set()
+        c, s = math.cos(yaw), math.sin(yaw)
+        hl, hw = EGO_LENGTH_M / 2 + _PED_CLEAR_M, EGO_WIDTH_M / 2 + _PED_CLEAR_M
+        for k in near:
+            v, h = a.speed.item(base + k), a.yaw.item(base + k)
+            fx = px.item(k) + v * _PED_LOOK_S * math.cos(h) - x
+            fy = py.item(k) + v * _PED_LOOK_S * math.sin(h) - y
+            along, across = fx * c + fy * s, -fx * s + fy * c
+            nx, ny = px.item(k) - x, py.item(k) - y
+            ahead = nx * c + ny * s > EGO_LENGTH_M / 2
+            if abs(along) < hl and abs(across) < hw and not ahead:
+                hold.add(k)
+        person = self._api.person
+        for k in hold - self._ped_held:
+            person.setSpeed(self._ped_ids[k], 0.0)
+        for k in self._ped_held - hold:
+            person.setSpeed(self._ped_ids[k], self._ped_speed[k])
+        self._ped_held = hold
 
     def _step_jaywalkers(self) -> None:
         jay, api = self._jay, self._api
@@ -875,6 +919,8 @@ class Traffic:
         elif self._ego:
             api.vehicle.remove(self._ego_id)
             self._ego = False
+        if self._ego and self._ped_ids:
+            self._hold_pedestrians(ego_x, ego_y, ego_yaw)
         if len(self._jay):
             self._step_jaywalkers()
         api.simulationStep()

@@ -1,0 +1,100 @@
+"""The DDPG agent in traffic: its observation, warm start from the static agent, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from whydrive.agent.policy import AgentDriver
+from whydrive.agent.train import AgentConfig, make_training_env, train_agent, warm_start
+from whydrive.agent.wrappers import ObservationScaling
+from whydrive.env.hazards import N_HAZARD
+from whydrive.paths import AGENT_DIR
+
+
+def test_scaling_covers_the_hazard_features():
+    cfg = AgentConfig(traffic="busy").env_config()
+    assert cfg.red_light_ends_episode and cfg.has_traffic
+    sc = ObservationScaling.for_env(cfg)
+    assert sc.n_hazard == N_HAZARD and sc.size == 3 + 2 * cfg.n_waypoints + N_HAZARD
+    assert (sc.divisors()[-N_HAZARD:] == 1.0).all()
+    assert ObservationScaling.for_env(AgentConfig().env_config()).n_hazard == 0
+    with pytest.raises(ValueError, match="traffic is 'rush', expected none, light or busy"):
+        AgentConfig(traffic="rush")
+
+
+def test_warm_start_drives_as_the_static_agent_until_it_learns(tmp_path):
+    from whydrive.agent.train import _new_model
+
+    config = AgentConfig(traffic="busy")
+    env = make_training_env(config)
+    try:
+        model = _new_model(config, env)
+        warm_start(model, AGENT_DIR)
+        static = AgentDriver(AGENT_DIR)
+        rng = np.random.default_rng(0)
+        n = static.scaling.size
+        for _ in range(5):
+            obs = env.observation_space.sample()
+            obs[n:] = rng.uniform(-1, 1, N_HAZARD)  # whatever the hazards say
+            with th.no_grad():
+                a = model.actor(th.as_tensor(obs[None])).numpy()[0]
+            # The static agent sees the same (scaled) paper state.
+            raw = obs[:n] * static.scaling.divisors()
+            assert np.allclose(a, static.action(raw), atol=1e-5)
+        w = model.critic.qf0[0].weight
+        assert th.all(w[:, n:n + N_HAZARD] == 0)
+    finally:
+        env.close()
+
+
+def test_training_in_traffic_runs_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    cfg = AgentConfig(traffic="busy", episodes=2, init_from=str(AGENT_DIR), learning_starts=0,
+                      route_max_m=300.0)
+    train_agent(cfg, out, progress=False)
+    driver = AgentDriver(out)
+    assert driver.scaling.n_hazard == N_HAZARD
+    obs = np.zeros(driver.scaling.size, np.float32)
+    assert driver.action(obs).shape == (2,)
+    import dataclasses
+
+    train_agent(dataclasses.replace(cfg, episodes=3), out, resume=True, progress=False)
+    from whydrive.agent.train import read_episodes
+
+    rows = read_episodes(out)
+    assert len(rows) == 3
+    assert {r["outcome"] for r in rows} <= {"goal", "departure", "collision", "timeout",
+                                            "red_light"}
+
+
+def test_sigterm_checkpoints_like_ctrl_c(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    code = ("from whydrive.agent.train import AgentConfig, train_agent, TrainingInterrupted\n"
+            "try:\n"
+            f"    train_agent(AgentConfig(episodes=10000, route_max_m=300.0), {str(out)!r},"
+            " progress=False)\n"
+            "except TrainingInterrupted:\n"
+            "    raise SystemExit(130)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        csv = out / "episodes.csv"
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if csv.is_file() and len(csv.read_text().splitlines()) >= 4:  # 2 episodes
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 130
+    finally:
+        proc.kill()
+    meta = json.loads((out / "agent.json").read_text())
+    assert meta["status"] == "interrupted" and meta["episodes_done"] >= 2
+    assert (out / "train_state.pkl").is_file()

@@ -443,7 +443,10 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                                         help="critic-only steps on the "
                                                              "demonstrations"),
                 noise_sigma: float = typer.Option(0.2, "--noise-sigma",
-                                                  help="exploration noise std")) -> None:
+                                                  help="exploration noise std"),
+                bc_alpha: float = typer.Option(0.0, "--bc-alpha",
+                                               help="with demos: TD3+BC's actor loss "
+                                                    "(2.5), 0 for DDPG's")) -> None:
     """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
     from whydrive.agent.train import (
         AGENT_JSON,
@@ -482,7 +485,7 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                              init_from=str(init) if init else None, learning_starts=starts,
                              demo_steps=demo_steps, bc_steps=bc_steps,
                              critic_warmup_steps=critic_warmup_steps,
-                             noise_sigma=noise_sigma)
+                             noise_sigma=noise_sigma, bc_alpha=bc_alpha)
     except ValueError as e:
         _fail(str(e))
     # A run that wrote a checkpoint is kept, failed or not: it can be resumed.

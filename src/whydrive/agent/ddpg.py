@@ -6,16 +6,25 @@ The paper trains the actor at 1e-4 and the critic at 1e-3. Stable-Baselines3's D
 by hand once would be undone at the first gradient step. `TwoRateDDPG` keeps a schedule per
 network and overrides `_update_learning_rate` to give each optimizer its own; everything else
 (the update rule, target networks, replay buffer) is SB3's DDPG unchanged.
+
+With demonstrations (`set_demonstrations`) the actor's loss gains a behaviour-cloning term,
+TD3+BC's (Fujimoto and Gu 2021): -alpha Q(s, mu(s)) / mean|Q| on the replay batch plus the
+squared error of mu on a batch of the demonstrations, alpha 2.5. Without it, an actor fitted
+to the expert and then updated by a critic that has seen little but the expert's actions
+drifts to actions the critic overrates and forgets how to drive within a few hundred steps
+(measured in traffic: episodes ended after 9 steps from the first update on).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
+import torch.nn.functional as F
 from stable_baselines3 import DDPG
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
+from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 
 ACTOR_LR = 1e-4
 """Actor learning rate (paper Table II)."""
@@ -47,6 +56,49 @@ class TwoRateDDPG(DDPG):
                          _init_setup_model=False, **kwargs)
         if _init_setup_model:
             self._setup_model()
+
+    demo_observations: th.Tensor | None = None
+    demo_actions: th.Tensor | None = None
+    bc_alpha: float = 2.5
+
+    def set_demonstrations(self, observations: np.ndarray, actions: np.ndarray,
+                           alpha: float = 2.5, seed: int = 0) -> None:
+        """Keep the actor near these (scaled) observations' actions while it learns."""
+        self.demo_observations = th.as_tensor(observations, dtype=th.float32)
+        self.demo_actions = th.as_tensor(actions, dtype=th.float32)
+        self.bc_alpha = alpha
+        self._demo_rng = np.random.default_rng(seed)
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if self.demo_observations is None:
+            return super().train(gradient_steps, batch_size)
+        # SB3's TD3.train for DDPG (one critic, no target policy noise, no policy delay),
+        # with the actor's loss of TD3+BC.
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            d = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            with th.no_grad():
+                next_q = th.cat(self.critic_target(d.next_observations,
+                                                   self.actor_target(d.next_observations)),
+                                dim=1).min(dim=1, keepdim=True)[0]
+                target = d.rewards + (1 - d.dones) * self.gamma * next_q
+            critic_loss = sum(F.mse_loss(q, target)
+                              for q in self.critic(d.observations, d.actions))
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+            q = self.critic.q1_forward(d.observations, self.actor(d.observations))
+            idx = th.as_tensor(self._demo_rng.integers(len(self.demo_observations),
+                                                       size=batch_size))
+            bc = F.mse_loss(self.actor(self.demo_observations[idx]), self.demo_actions[idx])
+            actor_loss = -self.bc_alpha * q.mean() / q.abs().mean().detach() + bc
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
 
     def _setup_model(self) -> None:
         super()._setup_model()

@@ -85,6 +85,7 @@ AGENT_JSON = "agent.json"
 MODEL_ZIP = "model.zip"
 REPLAY_BUFFER = "replay_buffer.pkl"
 TRAIN_STATE = "train_state.pkl"
+DEMOS = "demonstrations.npz"
 EPISODES_CSV = "episodes.csv"
 LEARNING_CURVE = "learning_curve.png"
 
@@ -161,6 +162,10 @@ class AgentConfig:
     """Gradient steps fitting the actor to the demonstrations' actions (mean squared error,
     batch 256) before training: the actor starts out driving like the expert (Nair et al.
     2018's demonstration loss, applied up front). Not the paper's."""
+    bc_alpha: float = 0.0
+    """With demonstrations: keep the actor near them while it learns (TD3+BC's actor loss,
+    `TwoRateDDPG.set_demonstrations`; 2.5 is TD3+BC's), 0 for DDPG's own loss. Not the
+    paper's."""
     critic_warmup_steps: int = 0
     """Gradient steps of the critic alone on the demonstrations before training (its
     targets follow at tau 0.05), so that the first actor updates follow a critic that has
@@ -172,6 +177,8 @@ class AgentConfig:
     paper's."""
 
     def __post_init__(self) -> None:
+        if self.bc_alpha < 0 or (self.bc_alpha and not self.demo_steps):
+            raise ValueError("AgentConfig.bc_alpha must be >= 0 and needs demo_steps > 0")
         for name in ("demo_steps", "bc_steps", "critic_warmup_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -587,6 +594,10 @@ def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path
                              f"resume needs episodes >= that, got {config.episodes}")
         model = TwoRateDDPG.load(out_dir / MODEL_ZIP, env=env, device="cpu")
         model.load_replay_buffer(out_dir / REPLAY_BUFFER)
+        if config.bc_alpha > 0 and (out_dir / DEMOS).is_file():
+            demos = np.load(out_dir / DEMOS)
+            model.set_demonstrations(demos["observations"], demos["actions"],
+                                     config.bc_alpha, config.seed + state["episodes_done"])
         prog = _Progress(state["episodes_done"], state["env_steps"], state["wall_s"],
                          state["episode_start_rng"])
         explore_rng = _generator(state["explore_rng"])
@@ -607,6 +618,9 @@ def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path
             pretrain_on_demonstrations(
                 model, demo_obs, demo_act, config.bc_steps, config.critic_warmup_steps,
                 np.random.default_rng(np.random.SeedSequence([config.seed, 2])))
+            if config.bc_alpha > 0:
+                model.set_demonstrations(demo_obs, demo_act, config.bc_alpha, config.seed)
+                np.savez_compressed(out_dir / DEMOS, observations=demo_obs, actions=demo_act)
             # Set-up time counts as training time.
             prog.wall_s = time.perf_counter() - t_demo
         prog.episode_start_rng = copy.deepcopy(base_env.np_random.bit_generator.state)

@@ -570,7 +570,8 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
 @dataset_app.command("build")
 def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive log dirs"),
                   protocol: str = typer.Option("paper", "--protocol",
-                                               help="paper, neutral or premise"),
+                                               help="paper, neutral, premise or scene (drives "
+                                                    "in traffic: many questions a frame)"),
                   out: Path = typer.Option(..., "--out"),
                   size: str = typer.Option("paper", "--size", help="paper or a frame count"),
                   seed: int = typer.Option(0, "--seed"),
@@ -586,8 +587,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
     from whydrive.dataset.protocols import PROTOCOLS
     from whydrive.world.maneuver import MANEUVERS
 
-    _choice("--protocol", protocol, PROTOCOLS)
+    _choice("--protocol", protocol, (*PROTOCOLS, "scene"))
     _seed(seed)
+    if protocol == "scene" and size == "paper":
+        _fail("--size is paper, expected a number of frames (the scene protocol has no "
+              "paper split)")
     # At 3 frames per category the 80/20 split leaves every category a test frame.
     least = 3 * len(MANEUVERS)
     if size != "paper" and not (size.isdigit() and int(size) >= least):

@@ -243,8 +243,13 @@ def _even(n: int, k: int) -> list[int]:
 
 def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -> dict:
     """Build a dataset from drive logs; returns the dataset card (counts)."""
+    if cfg.protocol == "scene":
+        from whydrive.dataset.scene import build_scene_dataset
+
+        return build_scene_dataset(drives, out, cfg)
     if cfg.protocol not in PROTOCOLS:
-        raise ValueError(f"protocol is {cfg.protocol!r}, expected one of {', '.join(PROTOCOLS)}")
+        raise ValueError(f"protocol is {cfg.protocol!r}, expected one of "
+                         f"{', '.join(PROTOCOLS)} or scene")
     frames, sources = load_frames(drives)
     chosen = select_frames(segments(frames, cfg.safety_margin_s, cfg.boundary_margin_s), cfg)
     samples = []

@@ -32,6 +32,10 @@ DATASET_FORMAT = "whydrive.dataset"
 DATASET_VERSION = 1
 CSV_COLUMNS = ("Question_ID", "Question", "Type", "Answer", "Path", "Category", "Town",
                "Segment", "PremiseTrue", "PrevPath")
+SCENE_COLUMNS = ("Family", "Cause", "Actor_ID", "Box")
+"""Extra CSV columns of the scene protocol: the question's family, the cause the frame's
+drive logged, the actor the answer is about (empty when none) and its box in the image
+(x0,y0,x1,y1 in pixels, empty when none)."""
 TOKEN = re.compile(r"[a-z0-9]+(?:-[a-z0-9]+)*|[^\sa-z0-9]")
 
 
@@ -168,6 +172,8 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
         for qa in qas:
             if qa.answer not in answer_set:
                 answer_set.append(qa.answer)
+    scene = any(hasattr(qa, "family") for _, qas in samples for qa in qas)
+    columns = CSV_COLUMNS + (SCENE_COLUMNS if scene else ())
     vocab: Counter = Counter()
     qid = 0
     image_ids: dict[str, int] = {}
@@ -184,11 +190,18 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
             for qa in qas:
                 qid += 1
                 vocab.update(tokenize(qa.question))
-                rows.append({"Question_ID": qid, "Question": qa.question, "Type": qa.qtype,
-                             "Answer": qa.answer, "Path": s.image, "Category": s.category,
-                             "Town": s.town, "Segment": s.segment,
-                             "PremiseTrue": int(qa.premise_true),
-                             "PrevPath": s.prev_image or ""})
+                row = {"Question_ID": qid, "Question": qa.question, "Type": qa.qtype,
+                       "Answer": qa.answer, "Path": s.image, "Category": s.category,
+                       "Town": s.town, "Segment": s.segment,
+                       "PremiseTrue": int(qa.premise_true), "PrevPath": s.prev_image or ""}
+                if scene:
+                    box = getattr(qa, "box", None)
+                    aid = getattr(qa, "actor_id", -1)
+                    row.update({"Family": qa.family, "Cause": qa.cause,
+                                "Actor_ID": "" if aid < 0 else aid,
+                                "Box": "" if box is None else
+                                ",".join(f"{v:.1f}" for v in box)})
+                rows.append(row)
                 questions.append({"image_id": image_id, "question": qa.question,
                                   "question_id": qid, "image": s.image})
                 annotations.append({
@@ -199,7 +212,7 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
                     "category": s.category, "town": s.town, "segment": s.segment})
         tmp = root / f"{split}.csv.tmp"
         with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+            w = csv.DictWriter(f, fieldnames=columns)
             w.writeheader()
             w.writerows(rows)
         os.replace(tmp, root / f"{split}.csv")
@@ -213,6 +226,8 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
     _dump(root / "vocab.json", sorted(vocab))
     card = {"counts": counts, "frames": len(samples),
             "questions": qid, "answers": len(answer_set)}
+    if "families" in info:
+        card["families"] = info["families"]
     _dump(root / "card.json", card)
     _dump(root / "meta" / "info.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
                                         **info})
@@ -231,6 +246,16 @@ def _write_card(root: Path, card: dict, info: dict, by_split) -> None:
         for town, c in sorted(towns.items()):
             lines.append(f"| {split} | {town} | "
                          + " | ".join(str(c.get(m.value, 0)) for m in MANEUVERS) + " |")
+    if "families" in card:
+        lines += ["", "Answers per family and split (balanced as the drives allow):", "",
+                  "| split | family | questions | answers | entropy (bits) | max | majority "
+                  "share | 1/k |", "|---|---|---|---|---|---|---|---|"]
+        for split, fams in sorted(card["families"].items()):
+            for fam, st in fams.items():
+                if st.get("questions"):
+                    lines.append(f"| {split} | {fam} | {st['questions']} | {st['answers']} | "
+                                 f"{st['entropy_bits']} | {st['max_entropy_bits']} | "
+                                 f"{st['majority_share']} | {st['uniform_share']} |")
     lines += ["", "![examples](examples.png)", ""]
     (root / "card.md").write_text("\n".join(lines))
     _examples_png(root, by_split)

@@ -1,0 +1,435 @@
+"""The scene protocol: many questions about one frame, each answered from the frame.
+
+Built from drives recorded in traffic (`whydrive drive --traffic ...`), whose rows carry the
+ego's light, hazards, longitudinal action and cause, and whose actors tables say what the
+camera shows. Each frame gets a scene graph (`scene_graph`): the actors in view (visible
+share at least `VISIBLE_MIN` and `VISIBLE_PX_MIN` pixels), each with its class, colour,
+where it is (ego lane ahead, oncoming lane, right or left of the road), distance bin and
+whether it moves; the ego's light ahead and its state; the ego's maneuver, longitudinal
+action and cause. The questions are generated from it, as NuScenes-QA builds its questions
+from scene graphs, in families:
+
+  action          what the car is doing: longitudinal action and maneuver together
+  cause           why it stops / slows down / waits / moves off (frames that ask for one)
+  exist           is there a pedestrian on the road / a car ahead / a traffic light ahead
+  count           how many cars / pedestrians can you see (0, 1, 2, 3 or more)
+  status          what colour is the traffic light ahead (red, yellow, green, no light)
+  distance        how far is the car ahead / the stop line (bins, or none)
+  counterfactual  would the car stop if the light were green / the pedestrian were not
+                  there (from the interventions the drive logged)
+  premise         a why-question naming a wrong cause, answered with a correction
+  unanswerable    what the camera cannot tell, answered with a refusal
+
+Every family has training templates and held-out paraphrase templates. Balance, as CLEVR
+balances its answers: per family and split, frames are drawn so that the family's answers
+are as even as the drives allow (each answer gets an equal share, an answer with fewer
+frames all it has, the rest shared out among the others), so that the question alone tells
+nothing beyond its family. The card reports each family's answer entropy and majority share.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from whydrive.world.maneuver import Maneuver
+
+FAMILIES = ("action", "cause", "exist", "count", "status", "distance", "counterfactual",
+            "premise", "unanswerable")
+VISIBLE_MIN = 0.3
+VISIBLE_PX_MIN = 40
+LANE_HALF_M = 1.75
+LIGHT_AHEAD_M = (5.0, 50.0)
+"""The ego's light is asked about while its stop line is this far ahead: nearer, its pole
+may be out of the camera's view; farther, its lamp is a few pixels."""
+REFUSAL = "I can't tell that from what the car sees."
+
+LONGITUDINAL_PHRASE = {"stopped": "standing still", "stopping": "stopping",
+                       "slowing_down": "slowing down", "keeping_speed": "keeping its speed",
+                       "speeding_up": "speeding up", "starting": "moving off"}
+MANEUVER_PHRASE = {"go_straight": "on a straight road", "turn_left": "in a left bend",
+                   "turn_right": "in a right bend",
+                   "turn_left_at_junction": "turning left at the T-junction",
+                   "turn_right_at_junction": "turning right at the T-junction"}
+CAUSE_ANSWER = {"red_light": "Because the traffic light is red.",
+                "lead_car": "Because the car ahead is slow or stopped.",
+                "pedestrian": "Because a pedestrian is in its way.",
+                "parked_car": "Because a car is parked in its lane.",
+                "curve": "Because the road bends ahead.",
+                "none": "Because nothing is in its way."}
+CAUSE_NAMED = {"red_light": "the red light", "lead_car": "the car ahead",
+               "pedestrian": "a pedestrian", "parked_car": "a parked car",
+               "curve": "the bend"}
+WHY_VERB = {"stopped": "waiting", "stopping": "stopping", "slowing_down": "slowing down",
+            "starting": "moving off"}
+COUNT_ANSWERS = ("0", "1", "2", "3 or more")
+DIST_BINS = ((10.0, "less than 10 m"), (25.0, "10 to 25 m"), (math.inf, "more than 25 m"))
+KIND_NAME = {"car": "car", "parked_car": "parked car", "pedestrian": "pedestrian"}
+
+# (training templates, held-out paraphrase templates)
+T = {
+    "action": (("What is the car doing?", "What is the vehicle doing right now?",
+                "Describe the car's action."),
+               ("Tell me what the ego vehicle is doing.", "What is the car up to?")),
+    "cause": (("Why is the car {v}?", "What makes the car {v}?", "Why is the vehicle {v}?"),
+              ("For what reason is the car {v}?", "How come the car is {v}?")),
+    "exist_ped": (("Is there a pedestrian on the road?", "Is anyone walking on the road?"),
+                  ("Is a person on the road ahead?",)),
+    "exist_car": (("Is there a car ahead?", "Is a car in front of us?"),
+                  ("Is any vehicle ahead in our lane?",)),
+    "exist_light": (("Is there a traffic light ahead?", "Do we have a traffic light ahead?"),
+                    ("Is a traffic signal coming up?",)),
+    "count_car": (("How many cars can you see?", "How many cars are visible?"),
+                  ("Count the cars in view.",)),
+    "count_ped": (("How many pedestrians can you see?", "How many people are visible?"),
+                  ("Count the pedestrians in view.",)),
+    "status": (("What colour is the traffic light ahead?", "Is the light ahead red, yellow "
+                "or green?"), ("Which colour does the signal ahead show?",)),
+    "dist_car": (("How far is the car ahead?", "How far away is the car in front?"),
+                 ("What is the distance to the vehicle ahead?",)),
+    "dist_line": (("How far is the stop line?", "How far away is the stop line?"),
+                  ("What is the distance to the stop line?",)),
+    "cf_light": (("Would the car stop if the light were green?",
+                  "If the light turned green, would the car still stop?"),
+                 ("Suppose the signal were green: would the car stay stopped?",)),
+    "cf_ped": (("Would the car stop if the pedestrian were not there?",
+                "Without the pedestrian, would the car still stop?"),
+               ("If nobody were on the road, would the car still stop?",)),
+    "premise": (("Why is the car {v} for {c}?", "Why does the car keep {v} for {c}?"),
+                ("How come the car is {v} for {c}?",)),
+    "unanswerable": (("What is the driver's name?", "Will it rain tomorrow?",
+                      "What song is playing on the radio?", "asdfgh qwerty?",
+                      "How old is the car?"),
+                     ("What does the passenger want for dinner?", "zxcv bnm?")),
+}
+
+
+@dataclass(frozen=True)
+class SceneQA:
+    question: str
+    answer: str
+    family: str
+    cause: str = ""
+    actor_id: int = -1
+    box: tuple[float, float, float, float] | None = None
+    premise_true: bool = True
+    sub: str = ""
+    """The question's kind within its family (its template key): balancing is per kind, so
+    that "is there a pedestrian?" is not mostly "no" while "is there a car?" is mostly
+    "yes"."""
+
+    @property
+    def qtype(self) -> str:
+        return self.family
+
+
+def _pick(key: str, k: int, paraphrase: bool) -> str:
+    ts = T[key][1 if paraphrase else 0]
+    return ts[k % len(ts)]
+
+
+def dist_bin(d: float) -> str:
+    for hi, name in DIST_BINS:
+        if d < hi:
+            return name
+    return DIST_BINS[-1][1]
+
+
+def where(y_m: float) -> str:
+    if abs(y_m) <= LANE_HALF_M:
+        return "ego_lane"
+    if LANE_HALF_M < y_m <= 3 * LANE_HALF_M:
+        return "oncoming_lane"
+    return "left_of_road" if y_m > 0 else "right_of_road"
+
+
+def scene_graph(row, actors: pd.DataFrame) -> dict:
+    """The scene graph of one frame: its row (a drive table row) and its actors in view."""
+    seen = actors[(actors.visible >= VISIBLE_MIN) & (actors.visible_px >= VISIBLE_PX_MIN)]
+    objs = []
+    for a in seen.itertuples():
+        objs.append({"id": int(a.actor), "kind": a.kind, "colour": int(a.colour),
+                     "where": where(a.y_m), "distance_m": float(a.distance_m),
+                     "distance": dist_bin(a.distance_m), "moving": a.speed_mps > 0.3,
+                     "box": (float(a.x0), float(a.y0), float(a.x1), float(a.y1)),
+                     "x_m": float(a.x_m)})
+    light = None
+    if row.light_state in ("G", "y", "r") and LIGHT_AHEAD_M[0] <= row.stop_line_m <= \
+            LIGHT_AHEAD_M[1]:
+        light = {"state": {"G": "green", "y": "yellow", "r": "red"}[row.light_state],
+                 "id": int(row.light_id), "stop_line_m": float(row.stop_line_m)}
+    return {"objects": objs, "light": light, "maneuver": row.maneuver,
+            "longitudinal": row.longitudinal_action, "cause": row.cause,
+            "cause_asked": bool(row.cause_asked), "cause_actor_id": int(row.cause_actor_id),
+            "stop_line_m": float(row.stop_line_m),
+            "effects": {c: float(getattr(row, f"effect_{c}")) for c in CAUSE_NAMED}}
+
+
+def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[SceneQA]]:
+    """Every question the scene graph answers, by family (a family may have none)."""
+    out: dict[str, list[SceneQA]] = {f: [] for f in FAMILIES}
+    objs = g["objects"]
+    box_of = {o["id"]: o["box"] for o in objs}
+    lon, man = g["longitudinal"], g["maneuver"]
+    out["action"].append(SceneQA(_pick("action", key, paraphrase),
+                                 f"The car is {LONGITUDINAL_PHRASE[lon]} "
+                                 f"{MANEUVER_PHRASE[man]}.", "action"))
+    if g["cause_asked"] and lon in WHY_VERB:
+        c = g["cause"]
+        aid = g["cause_actor_id"] if c in ("lead_car", "pedestrian", "parked_car") else -1
+        out["cause"].append(SceneQA(_pick("cause", key, paraphrase).format(v=WHY_VERB[lon]),
+                                    CAUSE_ANSWER[c], "cause", c, aid, box_of.get(aid)))
+        # A wrong cause named: corrected with the true one.
+        wrong = [w for w in CAUSE_NAMED if w != c]
+        w = wrong[key % len(wrong)]
+        out["premise"].append(SceneQA(
+            _pick("premise", key, paraphrase).format(v=WHY_VERB[lon], c=CAUSE_NAMED[w]),
+            f"Not for {CAUSE_NAMED[w]}: {CAUSE_ANSWER[c][0].lower()}{CAUSE_ANSWER[c][1:]}",
+            "premise", c, aid, box_of.get(aid), premise_true=False))
+    on_road = [o for o in objs if o["kind"] == "pedestrian"
+               and o["where"] in ("ego_lane", "oncoming_lane")]
+    ahead = sorted((o for o in objs if o["kind"] == "car" and o["where"] == "ego_lane"
+                    and o["x_m"] > 0), key=lambda o: o["distance_m"])
+    out["exist"].append(SceneQA(_pick("exist_ped", key, paraphrase),
+                                "Yes." if on_road else "No.", "exist", "",
+                                on_road[0]["id"] if on_road else -1,
+                                on_road[0]["box"] if on_road else None))
+    out["exist"].append(SceneQA(_pick("exist_car", key, paraphrase),
+                                "Yes." if ahead else "No.", "exist", "",
+                                ahead[0]["id"] if ahead else -1,
+                                ahead[0]["box"] if ahead else None))
+    out["exist"].append(SceneQA(_pick("exist_light", key, paraphrase),
+                                "Yes." if g["light"] else "No.", "exist"))
+    n_cars = sum(o["kind"] in ("car", "parked_car") for o in objs)
+    n_peds = sum(o["kind"] == "pedestrian" for o in objs)
+    out["count"].append(SceneQA(_pick("count_car", key, paraphrase),
+                                COUNT_ANSWERS[min(n_cars, 3)] + ".", "count"))
+    out["count"].append(SceneQA(_pick("count_ped", key, paraphrase),
+                                COUNT_ANSWERS[min(n_peds, 3)] + ".", "count"))
+    if g["light"] is not None or not (0 <= g["stop_line_m"] < LIGHT_AHEAD_M[0]):
+        state = g["light"]["state"] if g["light"] else "no light"
+        out["status"].append(SceneQA(_pick("status", key, paraphrase),
+                                     "There is no traffic light ahead." if state == "no light"
+                                     else f"The light is {state}.", "status"))
+    out["distance"].append(SceneQA(
+        _pick("dist_car", key, paraphrase),
+        f"The car ahead is {dist_bin(ahead[0]['distance_m'])} away." if ahead
+        else "There is no car ahead.", "distance", "", ahead[0]["id"] if ahead else -1,
+        ahead[0]["box"] if ahead else None))
+    if g["light"] is not None or not (0 <= g["stop_line_m"] < LIGHT_AHEAD_M[0]):
+        out["distance"].append(SceneQA(
+            _pick("dist_line", key, paraphrase),
+            f"The stop line is {dist_bin(g['stop_line_m'])} away." if g["light"]
+            else "There is no stop line ahead.", "distance"))
+    if lon in ("stopped", "stopping") and g["cause_asked"]:
+        if g["light"] is not None and g["light"]["state"] in ("red", "yellow"):
+            goes = g["effects"]["red_light"] > 0.3 or (g["cause"] == "red_light")
+            out["counterfactual"].append(SceneQA(_pick("cf_light", key, paraphrase),
+                                                 "No." if goes else "Yes.", "counterfactual",
+                                                 g["cause"]))
+        if on_road or g["cause"] == "pedestrian":
+            goes = g["effects"]["pedestrian"] > 0.3 or g["cause"] == "pedestrian"
+            out["counterfactual"].append(SceneQA(_pick("cf_ped", key, paraphrase),
+                                                 "No." if goes else "Yes.", "counterfactual",
+                                                 g["cause"]))
+    out["unanswerable"].append(SceneQA(_pick("unanswerable", key, paraphrase), REFUSAL,
+                                       "unanswerable"))
+    return {f: [dataclasses.replace(qa, sub=_template_key(qa.question)) for qa in qas]
+            for f, qas in out.items()}
+
+
+def _template_key(question: str) -> str:
+    for k, (train, para) in T.items():
+        for t in (*train, *para):
+            head = t.split("{")[0]
+            if question == t or (head and question.startswith(head)):
+                return k
+    return ""
+
+
+def balanced_take(answers: list[str], budget: int, rng: np.random.Generator) -> list[int]:
+    """Indices of `answers` (one per candidate) to keep: `budget` in all, the answers as even
+    as their counts allow (water-filling), chosen at random within each answer."""
+    by: dict[str, list[int]] = {}
+    for i, a in enumerate(answers):
+        by.setdefault(a, []).append(i)
+    keys = sorted(by, key=lambda a: (len(by[a]), a))
+    left, out = min(budget, len(answers)), []
+    for n, a in enumerate(keys):
+        share = left // (len(keys) - n)
+        take = min(share, len(by[a]))
+        idx = by[a]
+        out.extend(idx[j] for j in rng.choice(len(idx), size=take, replace=False))
+        left -= take
+    return sorted(out)
+
+
+def entropy_and_majority(answers: list[str]) -> dict:
+    c = Counter(answers)
+    n = sum(c.values())
+    if not n:
+        return {"questions": 0}
+    p = np.array(list(c.values())) / n
+    k = len(c)
+    return {"questions": n, "answers": k, "entropy_bits": round(float(-(p * np.log2(p)).sum()),
+                                                                3),
+            "max_entropy_bits": round(math.log2(k), 3) if k > 1 else 0.0,
+            "majority": c.most_common(1)[0][0], "majority_share": round(float(p.max()), 4),
+            "uniform_share": round(1 / k, 4)}
+
+
+def maneuver_ok(m: str) -> bool:
+    try:
+        Maneuver(m)
+    except ValueError:
+        return False
+    return True
+
+
+CAUSE_FRAME_SHARE = 0.4
+"""Share of the frames drawn from those that ask for a cause (at most all there are)."""
+QUESTIONS_PER_FRAME = 5.0
+"""`size` frames give about this many questions each (the families' budgets)."""
+
+
+def _budget(answers: list[str], target: int) -> int:
+    """The largest number of questions, at most `target`, whose balanced take leaves the
+    family's majority share within 5 points of 1/k (as far as the counts allow)."""
+    k = len(set(answers))
+    if k <= 1:
+        return min(target, len(answers))
+    b = min(target, len(answers))
+    counts = sorted(Counter(answers).values())
+    floor = k * counts[0]
+    while b > floor:
+        # The water-filling's largest share at budget b.
+        left, share = b, 0
+        for n, c in enumerate(counts):
+            share = left // (k - n)
+            left -= min(share, c)
+        if share / b <= 1 / k + 0.05:
+            return b
+        b = max(floor, int(b * 0.9))
+    return b
+
+
+def build_scene_dataset(drives, out, cfg) -> dict:
+    """`dataset build --protocol scene`: frames of traffic drives, questions of every
+    family, balanced per family and split (module docstring). `cfg.size` is the number of
+    frames drawn before balancing ("paper" is refused)."""
+    from pathlib import Path
+
+    from whydrive.config import to_dict
+    from whydrive.dataset.build import _split_episodes, load_frames, prev_offset_frames, segments
+    from whydrive.dataset.layout import Sample, write_dataset
+    from whydrive.drivelog.reader import DriveLog
+
+    try:
+        size = int(cfg.size)
+    except ValueError:
+        raise ValueError(f"size is {cfg.size!r}, expected a number of frames (the scene "
+                         f"protocol has no paper split)") from None
+    frames, sources = load_frames(drives)
+    if "light_state" not in frames.columns or frames["light_state"].isna().any():
+        bad = [s["path"] for s in sources
+               if "light_state" not in DriveLog(s["path"]).frames().columns]
+        raise ValueError(f"{bad[0] if bad else drives[0]}: recorded without traffic; the scene "
+                         f"protocol needs drives recorded with `whydrive drive --traffic "
+                         f"light|busy`")
+    rng = np.random.default_rng(cfg.seed)
+    df = segments(frames, cfg.safety_margin_s, 0.0)
+    df["pool"] = _split_episodes(df, cfg, rng)
+    safe = df[df["safe"] & df["pool"].isin(["train", "test"])].reset_index(drop=True)
+    # Frames: `size` in all, the test share from the test pool.
+    n_test = round(size * cfg.test_episode_fraction)
+    picked = []
+    for split, n in (("train", size - n_test), ("test", n_test)):
+        pool = safe[safe["pool"] == split]
+        if len(pool) < n:
+            raise ValueError(f"only {len(pool)} safe {split} frames in the drives, {n} needed: "
+                             f"record more routes or ask for a smaller --size")
+        # A share from the frames that ask for a cause (the car stops, slows or starts),
+        # rarer than cruising; the rest uniformly.
+        asked = np.flatnonzero(pool["cause_asked"].to_numpy())
+        n_asked = min(len(asked), round(n * CAUSE_FRAME_SHARE))
+        first = rng.choice(asked, size=n_asked, replace=False)
+        rest = np.setdiff1d(np.arange(len(pool)), first)
+        second = rng.choice(rest, size=n - n_asked, replace=False)
+        picked.append(pool.iloc[np.sort(np.concatenate([first, second]))].assign(split=split))
+    chosen = pd.concat(picked, ignore_index=True)
+    # The actors each chosen frame shows.
+    actors_of: dict[tuple[int, int], pd.DataFrame] = {}
+    for i, src in enumerate(sources):
+        log = DriveLog(src["path"])
+        eps = set(chosen.loc[chosen["drive"] == i, "episode"])
+        for ep in sorted(eps):
+            a = log.actors(ep)
+            for f, g in a.groupby("frame"):
+                actors_of[(i, ep, int(f))] = g
+    empty = pd.DataFrame(columns=["visible", "visible_px"])
+    fps_of = {src["index"]: src["fps"] for src in sources}
+    source_of = {(d, e, f): s for d, e, f, s in
+                 zip(frames["drive"], frames["episode"], frames["frame"], frames["source"],
+                     strict=True)}
+    per_split: dict[str, dict[str, list[tuple[int, SceneQA]]]] = {}
+    graphs = []
+    for j, r in enumerate(chosen.itertuples()):
+        g = scene_graph(r, actors_of.get((r.drive, r.episode, r.frame), empty))
+        graphs.append(g)
+        fam = questions(g, j)
+        for f, qas in fam.items():
+            for qa in qas:
+                per_split.setdefault(r.split, {}).setdefault(f, []).append((j, qa))
+    keep: dict[int, list[SceneQA]] = {}
+    families_card: dict[str, dict] = {}
+    target = round(size * QUESTIONS_PER_FRAME / len(FAMILIES))
+    for split in ("train", "test"):
+        families_card[split] = {}
+        for f in FAMILIES:
+            cands = per_split.get(split, {}).get(f, [])
+            share = target if split == "train" else round(target * cfg.test_episode_fraction
+                                                         / (1 - cfg.test_episode_fraction))
+            subs = sorted({qa.sub for _, qa in cands})
+            kept = []
+            for sub in subs:
+                part = [(j, qa) for j, qa in cands if qa.sub == sub]
+                answers = [qa.answer for _, qa in part]
+                for i in balanced_take(answers, _budget(answers, share // len(subs)), rng):
+                    kept.append(part[i])
+            for j, qa in kept:
+                keep.setdefault(j, []).append(qa)
+            families_card[split][f] = entropy_and_majority([qa.answer for _, qa in kept])
+    samples = []
+    key = 0
+    splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
+                                                    if cfg.paraphrase else [])
+    for split, para in splits:
+        base = "test" if split == "test_paraphrase" else split
+        for j, r in enumerate(chosen.itertuples()):
+            if r.split != base or j not in keep:
+                continue
+            qas = keep[j]
+            if para:
+                # The same frames and answers, asked with the held-out templates.
+                fam = questions(graphs[j], j, paraphrase=True)
+                alt = {(qa.family, qa.answer): qa for qas2 in fam.values() for qa in qas2}
+                qas = [alt.get((qa.family, qa.answer), qa) for qa in qas]
+            image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
+            prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive], cfg.prev_offset_s))
+            prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
+            samples.append((Sample(split, Path(r.source), image, r.town, r.maneuver,
+                                   r.segment, key, Path(source_of[(r.drive, r.episode, prev)]),
+                                   prev_image), qas))
+            key += 1
+    answers = sorted({qa.answer for _, qas in samples for qa in qas})
+    info = {"protocol": "scene", "seed": cfg.seed, "size": cfg.size,
+            "prev_offset_s": cfg.prev_offset_s, "config": to_dict(cfg), "sources": sources,
+            "families": families_card,
+            "label_source": "drive log ground truth: rows (lights, hazards, longitudinal "
+                            "action, cause by intervention) and actors tables"}
+    return write_dataset(Path(out), samples, info, answers)

@@ -54,8 +54,9 @@ def main() -> None:
            "questions_with_paraphrase_split": card["questions"], "answers": card["answers"],
            "wall_s": round(wall, 1), "families": fam}
     if args.twice:
-        again = args.out.with_name(args.out.name + "-again")
-        shutil.rmtree(again, ignore_errors=True)
+        # Same directory name (the card's title), another parent.
+        again = args.out.with_name(args.out.name + "-again") / args.out.name
+        shutil.rmtree(again.parent, ignore_errors=True)
         build_dataset(args.drives, again, cfg)
         out["byte_identical"] = _same(args.out, again)
     print(json.dumps(out))

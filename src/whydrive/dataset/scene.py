@@ -293,7 +293,7 @@ def maneuver_ok(m: str) -> bool:
 
 CAUSE_FRAME_SHARE = 0.4
 """Share of the frames drawn from those that ask for a cause (at most all there are)."""
-QUESTIONS_PER_FRAME = 5.0
+QUESTIONS_PER_FRAME = 9.0
 """`size` frames give about this many questions each (the families' budgets)."""
 
 
@@ -395,12 +395,19 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             share = target if split == "train" else round(target * cfg.test_episode_fraction
                                                          / (1 - cfg.test_episode_fraction))
             subs = sorted({qa.sub for _, qa in cands})
+            parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
+            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs))
+                       for sub in subs}
+            answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
+            if len(subs) > 1 and not set.intersection(*answer_sets):
+                # Kinds with answers of their own ("the car ahead is ..." and "the stop line
+                # is ..."): as many of each, so that the family is as even as each kind.
+                budgets = dict.fromkeys(subs, min(budgets.values()))
             kept = []
             for sub in subs:
-                part = [(j, qa) for j, qa in cands if qa.sub == sub]
-                answers = [qa.answer for _, qa in part]
-                for i in balanced_take(answers, _budget(answers, share // len(subs)), rng):
-                    kept.append(part[i])
+                answers = [qa.answer for _, qa in parts[sub]]
+                for i in balanced_take(answers, budgets[sub], rng):
+                    kept.append(parts[sub][i])
             for j, qa in kept:
                 keep.setdefault(j, []).append(qa)
             families_card[split][f] = entropy_and_majority([qa.answer for _, qa in kept])

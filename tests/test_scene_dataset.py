@@ -86,6 +86,9 @@ def test_every_family_answers_what_the_log_says(scene):
                 "car", "parked_car")
             n = int(vis.kind.isin(kinds).sum())
             assert a == COUNT_ANSWERS[min(n, 3)] + "."
+        elif fam == "exist" and ("pedestrian" in q or "walking" in q or "person" in q):
+            crossing = vis[(vis.kind == "pedestrian") & vis.y_m.between(-1.75, 5.25)]
+            assert a == ("Yes." if len(crossing) else "No.")
         elif fam == "exist" and "car" in q:
             ahead = vis[(vis.kind == "car") & (vis.y_m.abs() <= 1.75) & (vis.x_m > 0)]
             assert a == ("Yes." if len(ahead) else "No.")

@@ -4,8 +4,9 @@ Built from drives recorded in traffic (`whydrive drive --traffic ...`), whose ro
 ego's light, hazards, longitudinal action and cause, and whose actors tables say what the
 camera shows. Each frame gets a scene graph (`scene_graph`): the actors in view (visible
 share at least `VISIBLE_MIN` and `VISIBLE_PX_MIN` pixels), each with its class, colour,
-where it is (ego lane ahead, oncoming lane, right or left of the road), distance bin and
-whether it moves; the ego's light ahead and its state; the ego's maneuver, longitudinal
+where it is (ego lane, oncoming lane, crossing the carriageway, right or left of the road),
+distance bin and whether it moves; the ego's light ahead (an object of class
+traffic_light) and its state; the ego's maneuver, longitudinal
 action and cause. The questions are generated from it, as NuScenes-QA builds its questions
 from scene graphs, in families:
 
@@ -140,7 +141,11 @@ def dist_bin(d: float) -> str:
     return DIST_BINS[-1][1]
 
 
-def where(y_m: float) -> str:
+def where(y_m: float, kind: str = "car") -> str:
+    """ego_lane, oncoming_lane, crossing (a pedestrian on the carriageway), left_of_road or
+    right_of_road (the sidewalks and beyond), from the lateral offset in the car's frame."""
+    if kind == "pedestrian" and -LANE_HALF_M <= y_m <= 3 * LANE_HALF_M:
+        return "crossing"
     if abs(y_m) <= LANE_HALF_M:
         return "ego_lane"
     if LANE_HALF_M < y_m <= 3 * LANE_HALF_M:
@@ -154,7 +159,7 @@ def scene_graph(row, actors: pd.DataFrame) -> dict:
     objs = []
     for a in seen.itertuples():
         objs.append({"id": int(a.actor), "kind": a.kind, "colour": int(a.colour),
-                     "where": where(a.y_m), "distance_m": float(a.distance_m),
+                     "where": where(a.y_m, a.kind), "distance_m": float(a.distance_m),
                      "distance": dist_bin(a.distance_m), "moving": a.speed_mps > 0.3,
                      "box": (float(a.x0), float(a.y0), float(a.x1), float(a.y1)),
                      "x_m": float(a.x_m)})
@@ -163,6 +168,12 @@ def scene_graph(row, actors: pd.DataFrame) -> dict:
             LIGHT_AHEAD_M[1]:
         light = {"state": {"G": "green", "y": "yellow", "r": "red"}[row.light_state],
                  "id": int(row.light_id), "stop_line_m": float(row.stop_line_m)}
+        # The ego's light as an object of the graph (its head is not in the ID pass: no box).
+        objs.append({"id": -1, "light_id": light["id"], "kind": "traffic_light",
+                     "colour": -1, "state": light["state"], "where": "right_of_road",
+                     "distance_m": light["stop_line_m"],
+                     "distance": dist_bin(light["stop_line_m"]), "moving": False,
+                     "box": None, "x_m": light["stop_line_m"]})
     return {"objects": objs, "light": light, "maneuver": row.maneuver,
             "longitudinal": row.longitudinal_action, "cause": row.cause,
             "cause_asked": bool(row.cause_asked), "cause_actor_id": int(row.cause_actor_id),
@@ -174,7 +185,7 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
     """Every question the scene graph answers, by family (a family may have none)."""
     out: dict[str, list[SceneQA]] = {f: [] for f in FAMILIES}
     objs = g["objects"]
-    box_of = {o["id"]: o["box"] for o in objs}
+    box_of = {o["id"]: o["box"] for o in objs if o["id"] >= 0}
     lon, man = g["longitudinal"], g["maneuver"]
     out["action"].append(SceneQA(_pick("action", key, paraphrase),
                                  f"The car is {LONGITUDINAL_PHRASE[lon]} "
@@ -191,8 +202,7 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
             _pick("premise", key, paraphrase).format(v=WHY_VERB[lon], c=CAUSE_NAMED[w]),
             f"Not for {CAUSE_NAMED[w]}: {CAUSE_ANSWER[c][0].lower()}{CAUSE_ANSWER[c][1:]}",
             "premise", c, aid, box_of.get(aid), premise_true=False))
-    on_road = [o for o in objs if o["kind"] == "pedestrian"
-               and o["where"] in ("ego_lane", "oncoming_lane")]
+    on_road = [o for o in objs if o["kind"] == "pedestrian" and o["where"] == "crossing"]
     ahead = sorted((o for o in objs if o["kind"] == "car" and o["where"] == "ego_lane"
                     and o["x_m"] > 0), key=lambda o: o["distance_m"])
     out["exist"].append(SceneQA(_pick("exist_ped", key, paraphrase),

@@ -5,7 +5,7 @@
     whydrive drive --driver expert --town town02 --traffic busy --routes 20 --seed 7 \\
         --fps 10 --no-video --out runs/causes-town02-expert
     python benchmarks/scene_dataset.py --drives runs/scene-drive-town01 \\
-        runs/causes-town02-expert --size 20000 --out runs/scene-ds [--twice]
+        runs/causes-town02-expert --size 24000 --out runs/scene-ds [--twice]
 
 With --twice it builds again into OUT-again and says whether every file is byte-identical.
 """
@@ -29,7 +29,7 @@ def _same(a: Path, b: Path) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--drives", type=Path, nargs="+", required=True)
-    ap.add_argument("--size", default="20000")
+    ap.add_argument("--size", default="24000")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("runs/scene-ds"))
     ap.add_argument("--twice", action="store_true")

@@ -576,9 +576,17 @@ def train_agent(config: AgentConfig, out_dir: str | Path, resume: bool = False,
 
 
 def _train(config: AgentConfig, out_dir: Path, resume: bool, show: bool) -> Path:
+    env = make_training_env(config)
+    try:
+        return _train_in(env, config, out_dir, resume, show)
+    finally:
+        env.close()  # in traffic: SUMO (libsumo allows one simulation per process)
+
+
+def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool,
+              show: bool) -> Path:
     from tqdm.auto import tqdm
 
-    env = make_training_env(config)
     base_env: TownDriveEnv = env.unwrapped
     if resume:
         meta = read_agent_json(out_dir)

@@ -372,20 +372,10 @@ class RouteHazards:
             out[2] = min(max((lead[1] - v) / SPEED_SCALE_MPS, -1.0), 1.0)
             self.lead = {"id": lead[0], "gap_m": g, "speed_along_mps": lead[1]}
         if ped is not None:
-            g = max(ped_gap, 0.0)
-            out[8], out[9] = 1.0, g / PED_RANGE_M
-            out[10] = min(max(ped[1] / PED_LATERAL_SCALE_M, -1.0), 1.0)
-            out[11] = min(max(ped[2] / PED_SPEED_SCALE_MPS, -1.0), 1.0)
-            self.pedestrian = {"id": ped[0], "distance_m": g, "lateral_m": ped[1],
-                               "lateral_speed_mps": ped[2]}
+            self.pedestrian = _person(out, 8, ped_gap, *ped)
         if walkers:
             w_gap, _, *walker = min(walkers)
-            g = max(w_gap, 0.0)
-            out[16], out[17] = 1.0, g / PED_RANGE_M
-            out[18] = min(max(walker[1] / PED_LATERAL_SCALE_M, -1.0), 1.0)
-            out[19] = min(max(walker[2] / PED_SPEED_SCALE_MPS, -1.0), 1.0)
-            self.walker = {"id": walker[0], "distance_m": g, "lateral_m": walker[1],
-                           "lateral_speed_mps": walker[2]}
+            self.walker = _person(out, 16, w_gap, *walker)
         if park is not None:
             g = max(park_gap, 0.0)
             out[12], out[13] = 1.0, g / PARKED_RANGE_M
@@ -414,6 +404,16 @@ class RouteHazards:
             "parked_car": self.parked,
             "zebra": self.zebra,
         }
+
+
+def _person(out: np.ndarray, at: int, gap: float, k: int, lat: float, v_lat: float
+            ) -> dict[str, Any]:
+    """Fill a pedestrian group's four features from `out[at]` on; its `info` entry."""
+    g = max(gap, 0.0)
+    out[at], out[at + 1] = 1.0, g / PED_RANGE_M
+    out[at + 2] = min(max(lat / PED_LATERAL_SCALE_M, -1.0), 1.0)
+    out[at + 3] = min(max(v_lat / PED_SPEED_SCALE_MPS, -1.0), 1.0)
+    return {"id": k, "distance_m": g, "lateral_m": lat, "lateral_speed_mps": v_lat}
 
 
 def _boxes_overlap(x: float, y: float, yaw: float, hl: float, hw: float, bx: float,

@@ -205,16 +205,7 @@ class TownDriveEnv(gym.Env):
         reward = 0.0
         terminated = truncated = False
         for _ in range(cfg.action_repeat):
-            car.step(cfg.dt_s)
-            if car.speed < 0.0:  # brakes stop the car; they never reverse it
-                car.speed = 0.0
-            elif car.speed > cfg.max_speed_mps:
-                car.speed = cfg.max_speed_mps
-            self.t += cfg.dt_s
-            x, y = car.position
-            self.i = route.track(x, y, self.i)
-            d, phi = route.frenet(x, y, car.heading, self.i)
-            self._d, self._phi = d, phi
+            x, y, d, phi = self._move()
             v = car.speed
             if abs(d) > cfg.departure_offset_m:
                 reward += DEPARTURE_REWARD
@@ -235,6 +226,22 @@ class TownDriveEnv(gym.Env):
         self.steps += 1
         self.episode_reward += reward
         return self._observe(), reward, terminated, truncated, self._info()
+
+    def _move(self):
+        """One physics tick of the car under its current action, tracked on the route:
+        (x, y, d, phi)."""
+        cfg, car, route = self.config, self.car, self.route
+        car.step(cfg.dt_s)
+        if car.speed < 0.0:  # brakes stop the car; they never reverse it
+            car.speed = 0.0
+        elif car.speed > cfg.max_speed_mps:
+            car.speed = cfg.max_speed_mps
+        self.t += cfg.dt_s
+        x, y = car.position
+        self.i = route.track(x, y, self.i)
+        d, phi = route.frenet(x, y, car.heading, self.i)
+        self._d, self._phi = d, phi
+        return x, y, d, phi
 
     def _step_traffic(self, steer: float, accel: float):
         """`step` with traffic: the static town's loop plus SUMO, the actors and the rules."""
@@ -257,18 +264,9 @@ class TownDriveEnv(gym.Env):
                         delta = math.copysign(dmax, delta)
             car.action = {"steering": delta, "acceleration": accel}
             self._steer_rad = delta
-            car.step(dt)
-            if car.speed < 0.0:
-                car.speed = 0.0
-            elif car.speed > cfg.max_speed_mps:
-                car.speed = cfg.max_speed_mps
-            self.t += dt
-            x, y = car.position
+            x, y, d, phi = self._move()
             x, y = float(x), float(y)
             heading = math.remainder(float(car.heading), math.tau)
-            self.i = route.track(x, y, self.i)
-            d, phi = route.frenet(x, y, car.heading, self.i)
-            self._d, self._phi = d, phi
             # The tick turned the car at the speed it began with.
             a_lat = v * v * abs(math.sin(math.atan(0.5 * math.tan(delta)))) / half_l
             v = car.speed

@@ -57,6 +57,7 @@ from whydrive.sensors.actor_shapes import (
     zebra_vertices,
 )
 from whydrive.sensors.appearance import Appearance
+from whydrive.sensors.sky import HAZE_GLSL
 from whydrive.sensors.streets import SIDEWALK_Z, piece_xy
 from whydrive.sensors.town_props import light_lamps
 from whydrive.world.town import Town
@@ -468,6 +469,7 @@ in vec3 i_paint0;
 in vec3 i_paint1;
 in vec3 i_paint2;
 out vec3 v_col;
+""" + HAZE_GLSL + """
 void main() {
     vec3 p = in_pos;
     vec3 n = in_nrm;
@@ -491,11 +493,7 @@ void main() {
         + (u_sky_light - u_ground_light) * (0.5 + 0.5 * nw.z);
     vec3 col = m >= 4 ? albedo : albedo * light;
     gl_Position = u_mvp * vec4(w, 1.0);
-    vec3 d = w - u_eye;
-    float dist = length(d);
-    float fog = max(1.0 - exp(-u_density * dist), smoothstep(u_fade.x, u_fade.y, dist));
-    vec3 haze = u_haze + u_glow * pow(max(dot(d / max(dist, 1e-3), u_sun), 0.0), HAZE_POWER);
-    v_col = mix(col, haze, fog);
+    v_col = hazed(col, w);
 }
 """
 """The actors' vertex shader: the instance's pose and paint, sun and sky light per vertex,

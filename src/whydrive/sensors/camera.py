@@ -40,7 +40,7 @@ from whydrive.sensors import actors as actor_draw
 from whydrive.sensors.appearance import Appearance
 from whydrive.sensors.id_pass import ActorBoxes, IdPass, empty_boxes
 from whydrive.sensors.scene import SceneMesh, build_scene
-from whydrive.sensors.sky import HAZE_SUN_POWER, build_sky
+from whydrive.sensors.sky import HAZE_GLSL, build_sky
 from whydrive.world.route import Route
 from whydrive.world.sumo_net import Crossing
 from whydrive.world.town import Town
@@ -74,13 +74,10 @@ uniform vec2 u_fade;
 in vec3 in_pos;
 in vec3 in_col;
 out vec3 v_col;
+""" + HAZE_GLSL + """
 void main() {
     gl_Position = u_mvp * vec4(in_pos, 1.0);
-    vec3 d = in_pos - u_eye;
-    float dist = length(d);
-    float fog = max(1.0 - exp(-u_density * dist), smoothstep(u_fade.x, u_fade.y, dist));
-    vec3 haze = u_haze + u_glow * pow(max(dot(d / max(dist, 1e-3), u_sun), 0.0), HAZE_POWER);
-    v_col = mix(in_col, haze, fog);
+    v_col = hazed(in_col, in_pos);
 }
 """
 
@@ -219,9 +216,7 @@ class Camera:
 
     def _build_gl(self, ctx: moderngl.Context) -> None:
         app, sc = self.appearance, self.scene
-        self._prog = ctx.program(vertex_shader=_VERTEX.replace("HAZE_POWER",
-                                                               f"{HAZE_SUN_POWER:.1f}"),
-                                 fragment_shader=_FRAGMENT)
+        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self._vbo = ctx.buffer(sc.vertices.astype(np.float32).tobytes())
         self._ibo = ctx.buffer(sc.indices.astype(np.uint32).tobytes())
         self._vao = ctx.vertex_array(self._prog, [(self._vbo, "3f 3f", "in_pos", "in_col")],
@@ -324,8 +319,7 @@ class Camera:
         """The actors' program and buffers, made when a camera first draws traffic."""
         if self._actors is None:
             app = self.appearance
-            prog = ctx.program(vertex_shader=actor_draw.VERTEX.replace(
-                "HAZE_POWER", f"{HAZE_SUN_POWER:.1f}"), fragment_shader=_FRAGMENT)
+            prog = ctx.program(vertex_shader=actor_draw.VERTEX, fragment_shader=_FRAGMENT)
             prog["u_sun"].value = app.sun_direction
             prog["u_haze"].value = app.sky_horizon
             prog["u_glow"].value = app.sun_glow

@@ -22,6 +22,18 @@ from whydrive.sensors.noise import NoiseField
 
 HAZE_SUN_POWER = 8.0
 """Sharpness of the haze's glow towards the sun; the camera's vertex shader uses the same."""
+HAZE_GLSL = """
+vec3 hazed(vec3 col, vec3 w) {
+    vec3 d = w - u_eye;
+    float dist = length(d);
+    float fog = max(1.0 - exp(-u_density * dist), smoothstep(u_fade.x, u_fade.y, dist));
+    vec3 haze = u_haze + u_glow * pow(max(dot(d / max(dist, 1e-3), u_sun), 0.0), POWER);
+    return mix(col, haze, fog);
+}
+""".replace("POWER", f"{HAZE_SUN_POWER:.1f}")
+"""The vertex shaders' haze (the town's and the actors'): `col` seen from `u_eye` at world
+point `w` through the appearance's haze, fading to it by `u_fade`. Needs the uniforms u_eye,
+u_sun, u_haze, u_glow, u_density and u_fade declared before it."""
 
 _ELEVATIONS_DEG = (-2.5, 0, 1.5, 3, 5, 8, 12, 17, 23, 30, 38, 47, 57, 68, 79, 90)
 # The dome stops just below the horizon: lower down the ground always covers the frame

@@ -69,6 +69,20 @@ class TwoRateDDPG(DDPG):
         self.bc_alpha = alpha
         self._demo_rng = np.random.default_rng(seed)
 
+    def critic_step(self, d) -> float:
+        """One gradient step of the critic towards DDPG's TD target on replay batch `d`
+        (no target policy noise); returns its loss."""
+        with th.no_grad():
+            next_q = th.cat(self.critic_target(d.next_observations,
+                                               self.actor_target(d.next_observations)),
+                            dim=1).min(dim=1, keepdim=True)[0]
+            target = d.rewards + (1 - d.dones) * self.gamma * next_q
+        loss = sum(F.mse_loss(q, target) for q in self.critic(d.observations, d.actions))
+        self.critic.optimizer.zero_grad()
+        loss.backward()
+        self.critic.optimizer.step()
+        return float(loss.detach())
+
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         if self.demo_observations is None:
             return super().train(gradient_steps, batch_size)
@@ -79,16 +93,7 @@ class TwoRateDDPG(DDPG):
         for _ in range(gradient_steps):
             self._n_updates += 1
             d = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            with th.no_grad():
-                next_q = th.cat(self.critic_target(d.next_observations,
-                                                   self.actor_target(d.next_observations)),
-                                dim=1).min(dim=1, keepdim=True)[0]
-                target = d.rewards + (1 - d.dones) * self.gamma * next_q
-            critic_loss = sum(F.mse_loss(q, target)
-                              for q in self.critic(d.observations, d.actions))
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
+            self.critic_step(d)
             q = self.critic.q1_forward(d.observations, self.actor(d.observations))
             idx = th.as_tensor(self._demo_rng.integers(len(self.demo_observations),
                                                        size=batch_size))

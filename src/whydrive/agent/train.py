@@ -521,17 +521,8 @@ def pretrain_on_demonstrations(model: TwoRateDDPG, observations: np.ndarray,
         model.actor_target.load_state_dict(model.actor.state_dict())
     for _ in range(critic_steps):
         d = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
-        with th.no_grad():
-            q_next = th.cat(model.critic_target(d.next_observations,
-                                                model.actor_target(d.next_observations)),
-                            dim=1).min(dim=1, keepdim=True)[0]
-            target = d.rewards + (1 - d.dones) * model.gamma * q_next
-        loss = sum(F.mse_loss(q, target) for q in model.critic(d.observations, d.actions))
-        model.critic.optimizer.zero_grad()
-        loss.backward()
-        model.critic.optimizer.step()
+        out["critic_loss"] = model.critic_step(d)
         polyak_update(model.critic.parameters(), model.critic_target.parameters(), 0.05)
-        out["critic_loss"] = float(loss.detach())
     if critic_steps:
         model.critic_target.load_state_dict(model.critic.state_dict())
     return out

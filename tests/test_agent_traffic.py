@@ -98,3 +98,26 @@ def test_sigterm_checkpoints_like_ctrl_c(tmp_path):
     meta = json.loads((out / "agent.json").read_text())
     assert meta["status"] == "interrupted" and meta["episodes_done"] >= 2
     assert (out / "train_state.pkl").is_file()
+
+
+def test_demonstrations_fit_the_actor_and_survive_resume(tmp_path):
+    import dataclasses
+
+    from whydrive.agent.train import read_episodes
+
+    out = tmp_path / "demo-run"
+    cfg = AgentConfig(traffic="busy", episodes=1, demo_steps=400, bc_steps=400,
+                      critic_warmup_steps=20, bc_alpha=2.5, route_max_m=300.0)
+    train_agent(cfg, out, progress=False)
+    demos = np.load(out / "demonstrations.npz")
+    assert demos["observations"].shape == (400, ObservationScaling.for_env(
+        cfg.env_config()).size) and demos["actions"].shape == (400, 2)
+    # The actor drives close to the expert on the expert's own observations.
+    driver = AgentDriver(out)
+    raw = demos["observations"] * driver.scaling.divisors()
+    pred = np.array([driver.action(o) for o in raw[:100]])
+    assert np.mean((pred - demos["actions"][:100]) ** 2) < 0.05
+    train_agent(dataclasses.replace(cfg, episodes=2), out, resume=True, progress=False)
+    assert len(read_episodes(out)) == 2
+    with pytest.raises(ValueError, match="need demonstrations"):
+        AgentConfig(bc_steps=10)

@@ -135,6 +135,26 @@ def checkpoint(tmp_path_factory, own_dataset) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def scene(tmp_path_factory):
+    """(drives, dataset, card): expert drives in busy traffic (3 routes in each town,
+    5 fps) and the scene-protocol dataset of 400 of their frames. Read-only."""
+    from whydrive.dataset.build import BuildConfig, build_dataset
+    from whydrive.drivelog.record import DriveConfig, record_drives
+
+    root = tmp_path_factory.mktemp("scene")
+    drives = []
+    for town, seed in (("town01", 5), ("town02", 6)):
+        out = root / f"drive-{town}"
+        record_drives(DriveConfig(town=town, driver="expert", routes=3, seed=seed, fps=5,
+                                  video=False, route_max_m=500.0, traffic="busy"), out,
+                      progress=False)
+        drives.append(out)
+    ds = root / "ds"
+    card = build_dataset(drives, ds, BuildConfig(protocol="scene", size="400", seed=1))
+    return drives, ds, card
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _forensic_key_outside_home(tmp_path_factory) -> Iterator[None]:
     """Dashboards started by tests sign their logs with a key made for the test session,

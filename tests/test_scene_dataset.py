@@ -27,21 +27,6 @@ from whydrive.drivelog.record import DriveConfig, record_drives
 NAME = re.compile(r"images/(\w+)/d(\d+)_e(\d+)_(\d+)\.jpg")
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    drives = []
-    for town, seed in (("town01", 5), ("town02", 6)):
-        out = root / f"drive-{town}"
-        record_drives(DriveConfig(town=town, driver="expert", routes=3, seed=seed, fps=5,
-                                  video=False, route_max_m=500.0, traffic="busy"), out,
-                      progress=False)
-        drives.append(out)
-    ds = root / "ds"
-    card = build_dataset(drives, ds, BuildConfig(protocol="scene", size="400", seed=1))
-    return drives, ds, card
-
-
 def _rows(ds, split):
     with (ds / f"{split}.csv").open() as f:
         return list(csv.DictReader(f))

@@ -675,7 +675,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               out: Path = typer.Option(..., "--out"),
               split: str = typer.Option("train", "--split"),
               seed: int = typer.Option(0, "--seed"),
-              epochs: int = typer.Option(60, "--epochs"),
+              epochs: int = typer.Option(None, "--epochs", help="most epochs (default: "
+                                         "strong on a scene dataset 12, else 60)"),
               image_encoder: str = typer.Option(None, "--image-encoder",
                                                 help="efficientnet-lite2 (default), "
                                                      "efficientnet-lite0 or vgg19"),
@@ -703,7 +704,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     The strong model's defaults are the faithful recipe (README)."""
     _choice("--model", model, MODEL_KINDS)
     _seed(seed)
-    _at_least("--epochs", epochs, 1)
+    if epochs is not None:
+        _at_least("--epochs", epochs, 1)
     if members is not None:
         _at_least("--members", members, 1)
     if lr is not None and not 0 < lr <= 1:
@@ -740,7 +742,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
 
     with _removed_on_failure(out):
         try:
-            ckpt = train_vqa(data, out, config_for(model, **kw),
+            ckpt = train_vqa(data, out, config_for(model, data, **kw),
                              train_config_for(model, data, split=split, seed=seed,
                                               epochs=epochs, members=members, lr=lr,
                                               patience=patience, image_swap=image_swap))
@@ -780,15 +782,20 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
                   f"--no-baselines to skip them")
     _torch_setup()
     from whydrive.vqa.evaluate import evaluate_vqa
+    from whydrive.vqa.scene_eval import evaluate_scene, is_scene_dataset
 
+    scene = is_scene_dataset(data)
     with _removed_on_failure(out):
         try:
-            res = evaluate_vqa(model, data, split, out, baselines=baselines,
-                               progress=not as_json)
+            res = (evaluate_scene if scene else evaluate_vqa)(
+                model, data, split, out, baselines=baselines, progress=not as_json)
         except ValueError as e:
             _fail(str(e))
     keys = ("n", "accuracy", "per_category", "confusion", "ci95", "ece", "baselines",
             "false_premise_corrected", "true_premise_answered")
+    if scene:
+        keys = ("n", "accuracy", "ci95", "ece", "per_family", "baselines", "cause_confusion",
+                "grounding", "refusal", "per_town")
     typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
 
 
@@ -834,9 +841,16 @@ def vqa_faithfulness(model: list[Path] = typer.Option(..., "--model",
                      drives: list[Path] = typer.Option(..., "--drives"),
                      out: Path = typer.Option(..., "--out"),
                      every: int = typer.Option(10, "--every", help="explain every k-th frame"),
+                     protocol: str = typer.Option(
+                         "maneuver", "--protocol", help="maneuver (the why-question's "
+                         "maneuver) or scene (the cause answers, re-rendered without their "
+                         "cause, and the maneuver part with the action question)"),
                      as_json: bool = typer.Option(False, "--json")) -> None:
-    """Answers against what the agent did: agreement, mirror swaps, controls, flips."""
+    """Answers against what the agent did: agreement, mirror swaps, controls, flips; with
+    --protocol scene also the causes, and whether a cause answer changes when the cause is
+    taken out of the re-rendered frame."""
     _at_least("--every", every, 1)
+    _choice("--protocol", protocol, ("maneuver", "scene"))
     for d in drives:
         _drive_log(d)
     _out_dir("--out", out)
@@ -844,6 +858,26 @@ def vqa_faithfulness(model: list[Path] = typer.Option(..., "--model",
         _vqa_checkpoint(m)
     _torch_setup()
     from whydrive.vqa.faithfulness import faithfulness, write_faithfulness_report
+
+    if protocol == "scene":
+        if len(model) != 1:
+            _fail(f"--model is given {len(model)} times; --protocol scene checks one model")
+        from whydrive.vqa.faithfulness import SCENE_ACTION
+        from whydrive.vqa.scene_faithfulness import scene_faithfulness, write_scene_faithfulness
+
+        with _removed_on_failure(out):
+            try:
+                res, df = scene_faithfulness(model[0], drives, every=every,
+                                             progress=not as_json)
+                man, _ = faithfulness(model[0], drives, every=every, progress=not as_json,
+                                      question=SCENE_ACTION)
+            except ValueError as e:
+                _fail(str(e))
+            report = write_scene_faithfulness(out, res, df, man)
+        typer.echo(json.dumps({**res, "maneuver": man}))
+        if not as_json:
+            typer.echo(f"report: {report}")
+        return
 
     results = {}
     with _removed_on_failure(out):

@@ -142,8 +142,13 @@ def all_answers(protocol: str) -> list[str]:
 
 
 def maneuver_of_answer(answer: str) -> Maneuver | None:
-    """The maneuver an answer says the car performs (for faithfulness checks)."""
+    """The maneuver an answer says the car performs (for faithfulness checks); the scene
+    protocol's action answers ("The car is stopping in a left bend.") name one too."""
+    from whydrive.dataset.scene import MANEUVER_PHRASE
+
     for m in MANEUVERS:
+        if answer.startswith("The car is ") and answer.endswith(f" {MANEUVER_PHRASE[m.value]}."):
+            return m
         if answer in (PAPER_TABLE_I[m][1], what_answer(m), why_answer(m), ROAD_AHEAD[m]):
             return m
         if answer.startswith("The car is not") and answer.endswith(

@@ -253,6 +253,30 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
             for f, qas in out.items()}
 
 
+def template_of(question: str) -> str:
+    """The template (with its `{v}`, `{c}` slots) a question was made from; a question of no
+    template is its own."""
+    for pattern, t in _TEMPLATE_PATTERNS:
+        if pattern.fullmatch(question):
+            return t
+    return question
+
+
+def _patterns() -> list:
+    import re
+
+    out = []
+    for train, para in T.values():
+        for t in (*train, *para):
+            rx = re.escape(t).replace(r"\{v\}", "(.+?)").replace(r"\{c\}", "(.+?)")
+            out.append((re.compile(rx), t))
+    # The most literal template first: "Why is the car {v} for {c}?" before "... {v}?".
+    return sorted(out, key=lambda p: -len(p[1].replace("{v}", "").replace("{c}", "")))
+
+
+_TEMPLATE_PATTERNS = _patterns()
+
+
 def _template_key(question: str) -> str:
     for k, (train, para) in T.items():
         for t in (*train, *para):

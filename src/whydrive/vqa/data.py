@@ -35,6 +35,12 @@ class Item:
     town: str
     segment: str
     premise_true: bool
+    family: str = ""
+    """The scene protocol's question family (empty for the maneuver protocols)."""
+    cause: str = ""
+    actor_id: int = -1
+    box: tuple[float, float, float, float] | None = None
+    """The box (x0, y0, x1, y1; frame pixels) of the object the answer is about."""
 
 
 def read_split(root: str | Path, split: str) -> list[Item]:
@@ -51,8 +57,32 @@ def read_split(root: str | Path, split: str) -> list[Item]:
         for r in csv.DictReader(f):
             items.append(Item(int(r["Question_ID"]), r["Question"], r["Answer"], r["Type"],
                               r["Path"], r.get("PrevPath") or r["Path"], r["Category"],
-                              r["Town"], r["Segment"], r.get("PremiseTrue", "1") != "0"))
+                              r["Town"], r["Segment"], r.get("PremiseTrue", "1") != "0",
+                              r.get("Family") or "", r.get("Cause") or "",
+                              _int(r.get("Actor_ID"), path, "Actor_ID"),
+                              _box(r.get("Box"), path)))
     return items
+
+
+def _int(text: str | None, path: Path, field: str) -> int:
+    if not text:
+        return -1
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{path}: field {field} is {text!r}, expected an integer or "
+                         f"nothing") from None
+
+
+def _box(text: str | None, path: Path) -> tuple[float, float, float, float] | None:
+    if not text:
+        return None
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{path}: field Box is {text!r}, expected x0,y0,x1,y1 in "
+                         f"pixels or nothing") from None
+    return (x0, y0, x1, y1)
 
 
 _LR = re.compile(r"\b(left|right)\b", re.IGNORECASE)
@@ -100,16 +130,20 @@ class Vocabulary:
 
 
 class FeatureCache:
-    """Pooled vectors and grids of a dataset's images under one encoder."""
+    """Pooled vectors and grids of a dataset's images under one encoder.
+
+    Chunk files are memory-mapped, not read: a scene dataset's grids take ~10 GB, and
+    mapped pages are shared by every process reading the same cache (a model and its
+    baselines training side by side) and left to the OS to keep or drop."""
 
     def __init__(self, root: str | Path, encoder: ImageEncoder) -> None:
         self.root = Path(root)
         self.encoder = encoder
         self.dir = self.root / "features" / encoder.cache_name
         self.keys: list[str] = []
-        self.pooled = torch.zeros(0, encoder.channels)
-        self.grid: torch.Tensor | None = None
         self.chunks: list[str] = []
+        self._parts: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.pos: dict[str, tuple[int, int]] = {}
         index = self.dir / "index.json"
         if index.exists():
             # index.json names the chunk files in order; each chunk is written before the
@@ -119,17 +153,22 @@ class FeatureCache:
                 data = torch.load(self.dir / "features.pt", weights_only=True)
                 self._add(chunks, [data["pooled"]], [data["grid"]])
                 (self.dir / "features.pt").unlink()
-                chunks = list(self.chunks)
-                self.keys, self.chunks = [], []
-            ps, gs = [], []
-            for name in chunks:
-                data = torch.load(self.dir / name, weights_only=True)
-                ps.append(data["pooled"])
-                gs.append(data["grid"])
-                self.keys += data["keys"]
-            self.pooled, self.grid = torch.cat(ps), torch.cat(gs)
-            self.chunks = chunks
-        self.pos = {k: i for i, k in enumerate(self.keys)}
+            else:
+                for name in chunks:
+                    d = torch.load(self.dir / name, weights_only=True, mmap=True)
+                    self._append(d["keys"], d["pooled"], d["grid"])
+                    self.chunks.append(name)
+
+    def _append(self, keys: list[str], pooled: torch.Tensor, grid: torch.Tensor) -> None:
+        c = len(self._parts)
+        self._parts.append((pooled, grid))
+        for r, k in enumerate(keys):
+            self.pos[k] = (c, r)
+        self.keys += keys
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return tuple(self._parts[0][1].shape[2:])
 
     def ensure(self, keys: list[str], batch: int = 16, progress: bool = True,
                save_every_s: float = 60.0) -> None:
@@ -164,10 +203,7 @@ class FeatureCache:
     def _add(self, keys: list[str], pooled: list[torch.Tensor], grids: list[torch.Tensor]
              ) -> None:
         new_p, new_g = torch.cat(pooled), torch.cat(grids)
-        self.pooled = torch.cat([self.pooled, new_p]) if len(self.keys) else new_p
-        self.grid = torch.cat([self.grid, new_g]) if self.grid is not None else new_g
-        self.keys = self.keys + keys
-        self.pos = {k: i for i, k in enumerate(self.keys)}
+        self._append(keys, new_p, new_g)
         self.dir.mkdir(parents=True, exist_ok=True)
         name = f"features-{len(self.chunks):04d}.pt"
         tmp = self.dir / (name + ".tmp")
@@ -179,5 +215,17 @@ class FeatureCache:
         os.replace(tmp, self.dir / "index.json")
 
     def get(self, keys: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        idx = torch.tensor([self.pos[k] for k in keys])
-        return self.pooled[idx], self.grid[idx].float()
+        where = [self.pos[k] for k in keys]
+        p0, g0 = self._parts[0]
+        pooled = torch.empty(len(keys), *p0.shape[1:], dtype=torch.float32)
+        grid = torch.empty(len(keys), *g0.shape[1:], dtype=torch.float32)
+        by_chunk: dict[int, list[tuple[int, int]]] = {}
+        for i, (c, r) in enumerate(where):
+            by_chunk.setdefault(c, []).append((i, r))
+        for c, pairs in by_chunk.items():
+            out = torch.tensor([i for i, _ in pairs])
+            rows = torch.tensor([r for _, r in pairs])
+            p, g = self._parts[c]
+            pooled[out] = p[rows].float()
+            grid[out] = g[rows].float()
+        return pooled, grid

@@ -14,12 +14,14 @@ import torch
 
 from whydrive.dataset.build import PREV_OFFSET_S
 from whydrive.vqa.data import Vocabulary
+from whydrive.vqa.grounding import Evidence, GridGeometry, decode
 from whydrive.vqa.models import ModelConfig
 from whydrive.vqa.onnx_encoder import (
     make_runtime_head,
     make_runtime_image_encoder,
     make_runtime_sentences,
 )
+from whydrive.vqa.refusal import RefusalModel
 from whydrive.vqa.train import CHECKPOINT_FILE, load_checkpoint
 
 
@@ -49,9 +51,15 @@ class Explainer:
         self.encoder = make_runtime_image_encoder(cfg.image_encoder, tuple(cfg.input_hw),
                                                   cfg.vgg_weights, cfg.crop_top, runtime)
         self.sentences = make_runtime_sentences(runtime) if cfg.kind == "strong" else None
-        # `model` stays the torch module; answers go through `head` (the same maths).
-        self.head = make_runtime_head(self.model, (int(ckpt["image_channels"]),
-                                                   *map(int, ckpt["grid_hw"])), runtime)
+        # `model` stays the torch module; answers go through `head` (the same maths). A
+        # grounding model answers and points in one torch pass (`outputs`).
+        self.grounding = bool(cfg.grounding)
+        self.head = self.model if self.grounding else make_runtime_head(
+            self.model, (int(ckpt["image_channels"]), *map(int, ckpt["grid_hw"])), runtime)
+        self.refusal = RefusalModel.from_dict(ckpt["refusal"]) if ckpt.get("refusal") \
+            else None
+        self.geometry = GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top,
+                                     tuple(ckpt["grid_hw"])) if self.grounding else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
         # A live stream asks about frame t with an earlier one as the previous frame:
@@ -98,18 +106,43 @@ class Explainer:
     def from_features(self, pooled: torch.Tensor, grid: torch.Tensor,
                       prev_grid: torch.Tensor | None, questions: list[str]) -> np.ndarray:
         """(N, n_answers) calibrated probabilities from image features."""
-        logits = self.head(self.inputs(pooled, grid, prev_grid, questions)) / self.temperature
-        return torch.softmax(logits, dim=1).numpy()
+        return self.answer_features(pooled, grid, prev_grid, questions)[0]
 
-    def probabilities(self, frames: list[np.ndarray], questions: list[str],
-                      prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
-        """(N, n_answers) calibrated probabilities."""
+    @torch.no_grad()
+    def answer_features(self, pooled: torch.Tensor, grid: torch.Tensor,
+                        prev_grid: torch.Tensor | None, questions: list[str]
+                        ) -> tuple[np.ndarray, list[Evidence] | None]:
+        """Calibrated probabilities (N, n_answers), questions far from every trained one
+        refused (`vqa.refusal`), and for a grounding model each answer's evidence."""
+        batch = self.inputs(pooled, grid, prev_grid, questions)
+        evidence = None
+        if self.grounding:
+            out = self.model.outputs(batch)
+            logits = out["logits"]
+            evidence = decode(out["ground"], out["box"], out["objectness"], self.geometry)
+        else:
+            logits = self.head(batch)
+        p = torch.softmax(logits / self.temperature, dim=1).numpy()
+        if self.refusal is not None:
+            p = self.refusal.apply(p, batch["qvec"])
+        return p, evidence
+
+    def answer(self, frames: list[np.ndarray], questions: list[str],
+               prev_frames: list[np.ndarray] | None = None
+               ) -> tuple[np.ndarray, list[Evidence] | None]:
+        """`probabilities`, with each answer's evidence where the model points."""
         prev = self.config.reads_prev_frame
         if prev_frames is None:
             prev_frames = frames
         pooled, grid = self._encode(list(frames) + (list(prev_frames) if prev else []))
         n = len(frames)
-        return self.from_features(pooled[:n], grid[:n], grid[n:] if prev else None, questions)
+        return self.answer_features(pooled[:n], grid[:n], grid[n:] if prev else None,
+                                    questions)
+
+    def probabilities(self, frames: list[np.ndarray], questions: list[str],
+                      prev_frames: list[np.ndarray] | None = None) -> np.ndarray:
+        """(N, n_answers) calibrated probabilities."""
+        return self.answer(frames, questions, prev_frames)[0]
 
     def explain(self, frame: np.ndarray, question: str, prev_frame: np.ndarray | None = None,
                 k: int = 5) -> list[Answer]:

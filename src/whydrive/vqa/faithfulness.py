@@ -31,6 +31,8 @@ from whydrive.vqa.explainer import Explainer
 from whydrive.world.maneuver import MANEUVERS, Maneuver
 
 WHY = "Why is the car doing this?"
+SCENE_ACTION = "What is the car doing?"
+"""The scene protocol's action question: its answers name the maneuver too."""
 CHANGE_BINS_M = (-np.inf, -10.0, -3.0, -1.0, 0.0, 3.0, 10.0, np.inf)
 """Edges of the distance-to-change bins (m; positive: the change is still ahead)."""
 _BIN_SPANS = list(itertools.pairwise(None if np.isinf(e) else float(e) for e in CHANGE_BINS_M))
@@ -84,7 +86,7 @@ def _nearest(d: np.ndarray) -> float:
 
 
 def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int = 0,
-                   progress: bool = True) -> pd.DataFrame:
+                   progress: bool = True, question: str = WHY) -> pd.DataFrame:
     """Adds the answered maneuver and its confidence for the frame, its mirror and the
     blank, noise and shuffled controls."""
     from tqdm import tqdm
@@ -105,7 +107,7 @@ def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int =
             for s in tqdm(range(0, len(df), batch), disable=not progress,
                           desc=f"faithfulness {part_name or 'frames'} ({ex.config.kind})"):
                 part = df.iloc[s:s + batch]
-                q = [WHY] * len(part)
+                q = [question] * len(part)
                 if "shuf_" in parts:
                     other = df.iloc[shuffled[s:s + len(part)]]
                     variants = {"shuf_": ([load_rgb(p) for p in other["image"]],
@@ -196,13 +198,13 @@ def summarize(df: pd.DataFrame) -> dict:
 
 
 def faithfulness(model_dir: str | Path, drives: list[str | Path], every: int = 10,
-                 batch: int = 16, seed: int = 0, progress: bool = True
+                 batch: int = 16, seed: int = 0, progress: bool = True, question: str = WHY
                  ) -> tuple[dict, pd.DataFrame]:
     ex = Explainer(model_dir)
     df = explain_frames(ex, sample_frames(drives, every, ex.prev_offset_s), batch, seed,
-                        progress)
+                        progress, question)
     res = summarize(df)
-    res.update(model=ex.config.kind, every=every)
+    res.update(model=ex.config.kind, every=every, question=question)
     df["agree"] = df["pred"] == df["maneuver"]
     return res, df
 

@@ -43,6 +43,11 @@ class ModelConfig:
     earlier; the checkpoint keeps the offset, so live use matches)."""
     mirror_augment: bool = True
     """strong only: train on mirrored frames too, with left and right swapped."""
+    grounding: bool = False
+    """strong only: also say where in the frame the object the answer is about is: the
+    first attention glimpse is trained to point at it (the dataset's `Box`), a box head
+    regresses its box from each grid cell, and an objectness head says whether the answer
+    is about an object at all (`vqa.grounding`)."""
 
     @property
     def reads_prev_frame(self) -> bool:
@@ -109,10 +114,20 @@ class QuestionAttention(nn.Module):
         self.out_dim = dim * glimpses
 
     def forward(self, grid: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        v = torch.flatten(self.v(grid), 2) + self.pos  # (B, D, P)
-        a = self.score(torch.tanh(v + self.q(q).unsqueeze(2)))  # (B, G, P)
-        a = torch.softmax(a, dim=2)
-        return torch.flatten(torch.einsum("bgp,bdp->bgd", a, v), 1)
+        return self.attend(self.cells(grid), q)[0]
+
+    def cells(self, grid: torch.Tensor) -> torch.Tensor:
+        """The cells' features (B, D, P), which do not depend on the question."""
+        return torch.flatten(self.v(grid), 2) + self.pos
+
+    def attend(self, v: torch.Tensor, q: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(attended features, the glimpses' scores (B, G, P) before the softmax, the
+        question-conditioned cell features (B, D, P))."""
+        h = torch.tanh(v + self.q(q).unsqueeze(2))
+        s = self.score(h)  # (B, G, P)
+        a = torch.softmax(s, dim=2)
+        return torch.flatten(torch.einsum("bgp,bdp->bgd", a, v), 1), s, h
 
 
 class StrongVQA(nn.Module):
@@ -129,21 +144,50 @@ class StrongVQA(nn.Module):
             self.motion = GridReducer(image_channels, 16, cells, dim // 2)
             v_dim += dim // 2
         self.v_proj = nn.Sequential(nn.Linear(v_dim, dim), nn.ReLU())
+        if cfg.grounding:
+            # Each cell predicts the object's box relative to itself (FCOS-style), so any
+            # cell the pointer lands on inside a large object still gives its box.
+            self.box = nn.Conv1d(self.attention.v.out_channels, 4, 1)
+            self.objectness = nn.Linear(2 * dim, 1)
         self.null_image = nn.Parameter(torch.zeros(dim))
         self.null_question = nn.Parameter(torch.zeros(q_dim))
         self.head = nn.Sequential(nn.Dropout(0.3), nn.Linear(2 * dim, dim), nn.ReLU(),
                                   nn.Dropout(0.3), nn.Linear(dim, n_answers))
 
     def forward(self, batch: dict) -> torch.Tensor:
+        return self.outputs(batch)["logits"]
+
+    def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
+        """`logits` (B, answers); with grounding and the image also `ground` (B, P): the
+        pointer's scores over grid cells (the first glimpse's, before its softmax), `box`
+        (B, P, 4): each cell's box of the object (dx, dy of its centre from the cell's
+        centre, log width, log height; grid cells), `objectness` (B,): the logit that the
+        answer is about an object in the frame."""
         qv = batch["qvec"] if self.cfg.use_question else \
             self.null_question.expand(batch["qvec"].shape[0], -1)
         q = self.q_proj(qv)
+        out: dict[str, torch.Tensor] = {}
         if self.cfg.use_image:
             grid = batch["grid"]
-            parts = [self.layout(grid), self.attention(grid, q)]
-            if self.cfg.use_prev_frame:
-                parts.append(self.motion(grid - batch["prev_grid"]))
+            # Several questions about one frame: the frame's own features once. With
+            # `image_index` the grids are one per distinct frame, indexed per question.
+            idx = batch.get("image_index")
+            cells, layout = self.attention.cells(grid), self.layout(grid)
+            motion = self.motion(grid - batch["prev_grid"]) if self.cfg.use_prev_frame \
+                else None
+            if idx is not None:
+                cells, layout = cells[idx], layout[idx]
+                motion = motion[idx] if motion is not None else None
+            attended, scores, h = self.attention.attend(cells, q)
+            parts = [layout, attended] + ([motion] if motion is not None else [])
             v = self.v_proj(torch.cat(parts, dim=1))
+            if self.cfg.grounding:
+                out["ground"] = scores[:, 0]
+                out["box"] = self.box(h).transpose(1, 2)
         else:
             v = self.null_image.expand(q.shape[0], -1)
-        return self.head(torch.cat([v * q, v], dim=1))
+        fused = torch.cat([v * q, v], dim=1)
+        out["logits"] = self.head(fused)
+        if "ground" in out:
+            out["objectness"] = self.objectness(fused).squeeze(1)
+        return out

@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from whydrive.config import from_dict, to_dict
 from whydrive.vqa.data import FeatureCache, Item, Vocabulary, mirror_text, read_split
-from whydrive.vqa.encoders import SentenceEmbeddings
+from whydrive.vqa.encoders import SentenceEmbeddings, load_rgb
+from whydrive.vqa.grounding import GridGeometry, cell_targets
 from whydrive.vqa.models import ModelConfig, PaperVQA, StrongVQA
 from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
 
@@ -54,6 +55,10 @@ class TrainConfig:
     a shortcut the LSTM never has to beat: 250 town01 frames are learnt in a few epochs and
     unseen town02 frames then sway the answer (72/100 without swapping). Swapping makes the
     model learn the question. Leave it at 0 where answers depend on the image."""
+    group_by_frame: bool = False
+    """Batches hold whole frames' questions (frames shuffled, then all their questions), so
+    the strong model computes each frame's features once for all of them: the scene
+    protocol asks ~5 questions a frame."""
     members: int = 1
     """Answer heads trained alike from seeds `seed`, `seed + 1`, ...; the model answers with
     their mean probabilities. They share the frozen image features, so each extra member
@@ -74,6 +79,19 @@ class Ensemble(nn.Module):
         p = torch.stack([torch.softmax(m(batch), dim=1) for m in self.members]).mean(0)
         return torch.log(p.clamp_min(1e-12))
 
+    def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
+        """The members' mean: answer probabilities (as `forward`), pointer heat maps (the
+        log of the mean of their softmaxes), boxes and objectness logits (means)."""
+        outs = [m.outputs(batch) for m in self.members]
+        p = torch.stack([torch.softmax(o["logits"], dim=1) for o in outs]).mean(0)
+        res = {"logits": torch.log(p.clamp_min(1e-12))}
+        if "ground" in outs[0]:
+            heat = torch.stack([torch.softmax(o["ground"], dim=1) for o in outs]).mean(0)
+            res["ground"] = torch.log(heat.clamp_min(1e-12))
+            res["box"] = torch.stack([o["box"] for o in outs]).mean(0)
+            res["objectness"] = torch.stack([o["objectness"] for o in outs]).mean(0)
+        return res
+
 
 STRONG_MODEL = {"crop_top": 0.4, "input_hw": (192, 448)}
 """The strong model's defaults (issue 7's faithful recipe): a level camera's horizon is the
@@ -85,6 +103,16 @@ answer heads (issue 7 used five: 0.968 -> 0.9705 for one -> five; three keep the
 checkpoint under 25 MB in float16)."""
 
 
+SCENE_MODEL = {"image_encoder": "efficientnet-lite0", "input_hw": (256, 448), "crop_top": 0.2,
+               "mirror_augment": False, "grounding": True}
+"""The strong model's defaults on a scene dataset: traffic lights' heads stand above the
+horizon, which the maneuver recipe's 40% cut removes, so only the top 20% (sky) goes, and
+a taller input keeps the same scale; the grounding head points at the answer's object.
+Lite0 because each answer encodes a frame and its previous frame within a 40 ms bar: at
+256x448 on two cores it takes 15 ms a frame, Lite2 21 ms. Mirroring is off: the scene
+answers hold few left/right words, and mirrored features would double the 10 GB cache."""
+
+
 def paper_config(**kw) -> ModelConfig:
     return ModelConfig(kind="paper", use_prev_frame=False, mirror_augment=False, **kw)
 
@@ -93,12 +121,23 @@ def strong_config(**kw) -> ModelConfig:
     return ModelConfig(kind="strong", **{**STRONG_MODEL, **kw})
 
 
-def config_for(kind: str, **kw) -> ModelConfig:
+def config_for(kind: str, data: str | Path | None = None, **kw) -> ModelConfig:
+    """A model kind's defaults (the strong model's for a scene dataset when `data` is one),
+    `kw` on top."""
     if kind == "paper":
         return paper_config(**kw)
     if kind == "strong":
+        if data is not None and _dataset_info(data).get("protocol") == "scene":
+            return strong_config(**{**SCENE_MODEL, **kw})
         return strong_config(**kw)
     raise ValueError(f"model is {kind!r}, expected paper or strong")
+
+
+SCENE_TRAINING = {"group_by_frame": True, "batch_size": 64, "lr": 5e-4, "members": 1,
+                  "epochs": 12}
+"""The strong model's training defaults on a scene dataset: batches of whole frames (each
+frame's features computed once for its ~5 questions) and one answer head: an epoch of
+82k questions takes minutes on two cores, not seconds."""
 
 
 def train_config_for(kind: str, data: str | Path | None = None, **kw) -> TrainConfig:
@@ -107,6 +146,8 @@ def train_config_for(kind: str, data: str | Path | None = None, **kw) -> TrainCo
     base = dict(STRONG_TRAINING) if kind == "strong" else {}
     if data is not None:
         base["image_swap"] = default_image_swap(data)
+        if kind == "strong" and _dataset_info(data).get("protocol") == "scene":
+            base.update(SCENE_TRAINING)
     return TrainConfig(**{**base, **{k: v for k, v in kw.items() if v is not None}})
 
 
@@ -155,15 +196,19 @@ class Example:
     question: str
     answer: str
     category: str
+    box: tuple[float, float, float, float] | None = None
+    mirrored: bool = False
 
 
 def examples(items: list[Item], mirror: bool) -> list[Example]:
     from whydrive.world.maneuver import Maneuver
 
-    out = [Example(i.image, i.prev_image, i.question, i.answer, i.category) for i in items]
+    out = [Example(i.image, i.prev_image, i.question, i.answer, i.category, i.box)
+           for i in items]
     if mirror:
         out += [Example("mirror:" + i.image, "mirror:" + i.prev_image, mirror_text(i.question),
-                        mirror_text(i.answer), Maneuver(i.category).mirrored().value)
+                        mirror_text(i.answer), Maneuver(i.category).mirrored().value, i.box,
+                        True)
                 for i in items]
     return out
 
@@ -172,22 +217,56 @@ class Batcher:
     """Turns examples into model inputs from the feature cache."""
 
     def __init__(self, cfg: ModelConfig, cache: FeatureCache, vocab: Vocabulary,
-                 answers: list[str], sentences: SentenceEmbeddings | None) -> None:
+                 answers: list[str], sentences: SentenceEmbeddings | None,
+                 geometry: GridGeometry | None = None) -> None:
         self.cfg, self.cache, self.vocab = cfg, cache, vocab
         self.answer_index = {a: i for i, a in enumerate(answers)}
         self.sentences = sentences
+        self.geometry = geometry
+        self._targets: dict[tuple, tuple] = {}
 
-    def __call__(self, exs: list[Example]) -> dict:
-        pooled, grid = self.cache.get([e.image for e in exs])
-        batch = {"pooled": pooled, "grid": grid}
-        if self.cfg.reads_prev_frame:
-            batch["prev_grid"] = self.cache.get([e.prev for e in exs])[1]
+    def __call__(self, exs: list[Example], by_frame: bool = False) -> dict:
+        """`by_frame`: grids once per distinct frame, with `image_index` giving each
+        question's (the strong model only; the same answers, less work)."""
+        if by_frame and self.cfg.kind == "strong":
+            first: dict[tuple[str, str], int] = {}
+            index = [first.setdefault((e.image, e.prev), len(first)) for e in exs]
+            frames = list(first)
+            pooled, grid = self.cache.get([f[0] for f in frames])
+            batch = {"pooled": pooled[index], "grid": grid,
+                     "image_index": torch.tensor(index)}
+            if self.cfg.reads_prev_frame:
+                batch["prev_grid"] = self.cache.get([f[1] for f in frames])[1]
+        else:
+            pooled, grid = self.cache.get([e.image for e in exs])
+            batch = {"pooled": pooled, "grid": grid}
+            if self.cfg.reads_prev_frame:
+                batch["prev_grid"] = self.cache.get([e.prev for e in exs])[1]
         qs = [e.question for e in exs]
         batch["tokens"], batch["lengths"] = self.vocab.batch(qs)
         if self.sentences is not None:
             batch["qvec"] = self.sentences(qs)
         batch["target"] = torch.tensor([self.answer_index.get(e.answer, -100) for e in exs])
+        if self.cfg.grounding and self.geometry is not None:
+            ts = [self._box_targets(e.box, e.mirrored) for e in exs]
+            batch["has_box"] = torch.tensor([t is not None for t in ts], dtype=torch.float32)
+            cells = self.geometry.grid_hw[0] * self.geometry.grid_hw[1]
+            zero = (np.zeros(cells, np.float32), np.zeros((cells, 4), np.float32))
+            batch["ground_target"] = torch.from_numpy(np.stack([(t or zero)[0] for t in ts]))
+            batch["box_target"] = torch.from_numpy(np.stack([(t or zero)[1] for t in ts]))
         return batch
+
+    def _box_targets(self, box, mirrored: bool):
+        if box is None:
+            return None
+        key = (box, mirrored)
+        if key not in self._targets:
+            if mirrored:
+                w = self.geometry.frame_hw[1]
+                box = (w - box[2], box[1], w - box[0], box[3])
+            g = self.geometry.to_grid(box)
+            self._targets[key] = None if g is None else cell_targets(g, self.geometry.grid_hw)
+        return self._targets[key]
 
 
 def build_model(cfg: ModelConfig, channels: int, grid_hw: tuple[int, int], vocab: Vocabulary,
@@ -197,12 +276,13 @@ def build_model(cfg: ModelConfig, channels: int, grid_hw: tuple[int, int], vocab
     return StrongVQA(cfg, channels, grid_hw, SentenceEmbeddings.dim, n_answers)
 
 
-def _logits(model: nn.Module, batcher: Batcher, exs: list[Example], bs: int = 256):
+def _logits(model: nn.Module, batcher: Batcher, exs: list[Example], bs: int = 256,
+            by_frame: bool = False):
     model.eval()
     outs, targets = [], []
     with torch.no_grad():
         for i in range(0, len(exs), bs):
-            b = batcher(exs[i:i + bs])
+            b = batcher(exs[i:i + bs], by_frame=by_frame)
             outs.append(model(b))
             targets.append(b["target"])
     return torch.cat(outs), torch.cat(targets)
@@ -227,10 +307,39 @@ def _swap_images(batch: dict, share: float) -> None:
     n = batch["target"].shape[0]
     swap = torch.rand(n) < share
     other = torch.randperm(n)
-    for key in ("pooled", "grid", "prev_grid"):
+    # Grounding targets belong to the image: they move with it.
+    keys = ("pooled", "grid", "prev_grid", "ground_target", "box_target")
+    if "image_index" in batch:  # grids are per frame: swap the questions' frame indices
+        keys = ("pooled", "image_index", "ground_target", "box_target")
+    for key in keys:
         if key in batch:
             batch[key] = torch.where(swap.view(-1, *[1] * (batch[key].dim() - 1)),
                                      batch[key][other], batch[key])
+
+
+GROUNDING_WEIGHTS = {"point": 1.0, "box": 1.0, "objectness": 0.2}
+"""Weights of the grounding losses beside the answer's cross-entropy (which has 1)."""
+
+
+def _loss(model: nn.Module, b: dict) -> torch.Tensor:
+    """The answer's cross-entropy; with grounding also the pointer's cross-entropy against
+    the box's cell shares, the box regression (smooth L1) in every cell the box covers and
+    the objectness (whether the answer is about an object)."""
+    if not (model.cfg.grounding and "has_box" in b and model.cfg.use_image):
+        return F.cross_entropy(model(b), b["target"], ignore_index=-100)
+    out = model.outputs(b)
+    loss = F.cross_entropy(out["logits"], b["target"], ignore_index=-100)
+    loss = loss + GROUNDING_WEIGHTS["objectness"] * F.binary_cross_entropy_with_logits(
+        out["objectness"], b["has_box"])
+    m = b["has_box"] > 0
+    if m.any():
+        w = b["ground_target"][m]
+        point = -(w * F.log_softmax(out["ground"][m], dim=1)).sum(1).mean()
+        l1 = F.smooth_l1_loss(out["box"][m], b["box_target"][m], reduction="none").sum(2)
+        cover = (w > 0).float()
+        box = ((cover * l1).sum(1) / cover.sum(1).clamp_min(1.0)).mean()
+        loss = loss + GROUNDING_WEIGHTS["point"] * point + GROUNDING_WEIGHTS["box"] * box
+    return loss
 
 
 def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],
@@ -242,20 +351,29 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
     rng = random.Random(seed)
     best = {"val_loss": float("inf"), "epoch": -1, "state": None}
     history = []
+    groups: dict[str, list[int]] = {}
+    for k, e in enumerate(train_ex):
+        groups.setdefault(e.image, []).append(k)
     bar = tqdm(range(tcfg.epochs), desc=desc, disable=not progress)
     for epoch in bar:
         model.train()
         order: list[int] = []
         while len(order) < max(len(train_ex), tcfg.min_steps_per_epoch * tcfg.batch_size):
-            chunk = list(range(len(train_ex)))
-            rng.shuffle(chunk)
+            if tcfg.group_by_frame:
+                frames = list(groups)
+                rng.shuffle(frames)
+                chunk = [k for f in frames for k in groups[f]]
+            else:
+                chunk = list(range(len(train_ex)))
+                rng.shuffle(chunk)
             order += chunk
         total, n = 0.0, 0
         for i in range(0, len(order), tcfg.batch_size):
-            b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]])
+            b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]],
+                        by_frame=tcfg.group_by_frame)
             if tcfg.image_swap > 0:
                 _swap_images(b, tcfg.image_swap)
-            loss = F.cross_entropy(model(b), b["target"], ignore_index=-100)
+            loss = _loss(model, b)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -263,7 +381,7 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
             n += len(b["target"])
         row = {"epoch": epoch, "train_loss": total / max(n, 1)}
         if val_ex:
-            lg, tg = _logits(model, batcher, val_ex)
+            lg, tg = _logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame)
             row["val_loss"] = F.cross_entropy(lg, tg, ignore_index=-100).item()
             row["val_accuracy"] = (lg.argmax(1) == tg).float().mean().item()
         else:
@@ -316,9 +434,14 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     if mcfg.reads_prev_frame:
         need |= {e.prev for e in train_ex + val_ex}
     cache.ensure(sorted(need), progress=progress)
-    grid_hw = tuple(cache.grid.shape[2:])
+    grid_hw = cache.grid_hw
     sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
-    batcher = Batcher(mcfg, cache, vocab, answers, sentences)
+    frame_hw = tuple(load_rgb(data / items[0].image).shape[:2])
+    geometry = GridGeometry(frame_hw, mcfg.crop_top, grid_hw) if mcfg.grounding else None
+    if mcfg.grounding and not any(i.box for i in items):
+        raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
+                         f"model needs a scene dataset (`dataset build --protocol scene`)")
+    batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
     fitted = []
     for k in range(tcfg.members):
         if k:
@@ -347,7 +470,8 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         for t in [*model.parameters(), *model.buffers()]:
             if t.is_floating_point():
                 t.copy_(t.half().float())
-    temperature = fit_temperature(*_logits(model, batcher, val_ex)) if val_ex else 1.0
+    temperature = fit_temperature(*_logits(model, batcher, val_ex,
+                                           by_frame=tcfg.group_by_frame)) if val_ex else 1.0
     ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model_config": to_dict(mcfg), "train_config": to_dict(tcfg),
             "seed": tcfg.seed, "vocab": vocab.tokens, "answers": answers,
@@ -358,6 +482,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
             "weights_dtype": "float16",
             "history": history, "best_epoch": best_epoch, "members": tcfg.members,
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
+            "frame_hw": list(frame_hw), "refusal": _refusal(items, answers, sentences),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)
@@ -370,6 +495,21 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
                                   "prev_offset_s", "history")},
             indent=1))
     return ckpt
+
+
+def _refusal(items: list[Item], answers: list[str], sentences: SentenceEmbeddings | None
+             ) -> dict | None:
+    """The far-question refusal (`vqa.refusal`), calibrated on the training questions of a
+    dataset with an unanswerable family; None otherwise."""
+    from whydrive.dataset.scene import template_of
+    from whydrive.vqa.refusal import fit_refusal
+
+    if sentences is None or not any(i.family for i in items):
+        return None
+    model = fit_refusal([i.question for i in items], [template_of(i.question) for i in items],
+                        [i.family != "unanswerable" for i in items],
+                        lambda qs: sentences(qs).numpy(), answers)
+    return None if model is None else model.to_dict()
 
 
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:

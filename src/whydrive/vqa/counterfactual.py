@@ -1,0 +1,144 @@
+"""Re-rendering a recorded frame with its cause taken away.
+
+A drive is deterministic given its config and episode seed (the env, SUMO's traffic and a
+stateless driver's policy), so an episode is replayed tick by tick exactly as it was
+recorded; at the frames asked for, the camera renders the scene twice: as it was (checked
+against the logged frame) and with one intervention: an actor removed (its row made
+inactive, so neither the colour nor the ID pass draws it) or a light switched to green.
+The ego's pose, the camera, the appearance and every other actor stay as they were.
+
+`replay_interventions` yields, per asked frame, the original render, each intervention's
+render and the mean absolute difference between the original render and the logged JPEG
+(a replay that drifted from the recording shows up there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from whydrive.config import from_dict
+from whydrive.drivelog.reader import DriveLog
+from whydrive.vqa.encoders import load_rgb
+
+LIGHT_CAUSES = ("red_light",)
+ACTOR_CAUSES = ("lead_car", "pedestrian", "parked_car")
+
+
+@dataclass(frozen=True)
+class Intervention:
+    """`remove` an actor (its row in `Actors`) or make a light (its index in
+    `Traffic.lights()`) `green`."""
+
+    kind: str
+    target: int
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("remove", "green"):
+            raise ValueError(f"intervention is {self.kind!r}, expected remove or green")
+
+    @classmethod
+    def for_cause(cls, cause: str, actor_id: int) -> Intervention | None:
+        if actor_id < 0:
+            return None
+        if cause in LIGHT_CAUSES:
+            return cls("green", actor_id)
+        if cause in ACTOR_CAUSES:
+            return cls("remove", actor_id)
+        return None
+
+
+@dataclass
+class Rendered:
+    episode: int
+    frame: int
+    original: np.ndarray
+    variants: dict[Intervention, np.ndarray]
+    logged_diff: float
+    """Mean absolute difference (0-255) between `original` and the logged JPEG."""
+
+
+def _apply(iv: Intervention | None, actors, lights):
+    if iv is None:
+        return actors, lights
+    if iv.kind == "remove":
+        active = np.array(actors.active, copy=True)
+        if 0 <= iv.target < len(active):
+            active[iv.target] = False
+        active.setflags(write=False)
+        return dataclasses.replace(actors, active=active), lights
+    lights = tuple(dataclasses.replace(li, state="G") if k == iv.target else li
+                   for k, li in enumerate(lights))
+    return actors, lights
+
+
+def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]]
+                         ) -> Iterator[Rendered]:
+    """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
+    traffic drive and render each wanted frame as recorded and under each intervention."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from whydrive.drivelog.record import DriveConfig, _env_config, _make_policy
+    from whydrive.env.town_env import TownDriveEnv
+    from whydrive.sensors.appearance import Appearance
+    from whydrive.sensors.camera import Camera
+    from whydrive.world.town import Town
+
+    log = DriveLog(drive)
+    raw = dict(log.info.get("config") or {})
+    cfg = from_dict(DriveConfig, raw, where=f"{drive}: meta config")
+    if cfg.traffic in (None, "none"):
+        raise ValueError(f"{drive}: recorded without traffic; interventions need a drive "
+                         f"recorded with `whydrive drive --traffic light|busy`")
+    town = Town.named(cfg.town)
+    env = TownDriveEnv(town, _env_config(cfg))
+    policy, reset = _make_policy(cfg)(env.config)
+    every = max(1, round(30 / cfg.fps))
+    camera = None
+    tables = {int(r["episode"]): r for r in log.episodes}
+    try:
+        for k in sorted(wanted):
+            if k not in tables:
+                raise ValueError(f"{drive}: no episode {k} in the drive log")
+            frames = wanted[k]
+            seed = cfg.episode_seed(k)
+            look = (Appearance.random(seed) if cfg.appearance == "random"
+                    else Appearance.preset(cfg.appearance))
+            if camera is None or camera.appearance != look:
+                if camera is not None:
+                    camera.close()
+                camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
+                                seed=seed if cfg.appearance == "random" else 0)
+            table = log.table(k).set_index("frame")
+            obs, info = env.reset(seed=seed)
+            reset()
+            tick, last = 0, max(frames)
+            while True:
+                if tick % every == 0 and tick // every in frames:
+                    f = tick // every
+                    tr = env.traffic
+                    actors, lights = tr.actors(), tr.lights()
+                    orig = camera.render(info["x"], info["y"], info["yaw"], actors, lights,
+                                         tr.crossings)
+                    variants = {}
+                    for iv in frames[f]:
+                        a, li = _apply(iv, actors, lights)
+                        variants[iv] = camera.render(info["x"], info["y"], info["yaw"], a, li,
+                                                     tr.crossings)
+                    logged = load_rgb(log.root / table.loc[f, "image"])
+                    diff = float(np.abs(logged.astype(np.int16) - orig).mean())
+                    yield Rendered(k, f, orig, variants, diff)
+                    if f >= last:
+                        break
+                obs, _, terminated, truncated, info = env.step(policy(obs))
+                tick += 1
+                if terminated or truncated:
+                    break
+    finally:
+        if camera is not None:
+            camera.close()
+        env.close()

@@ -1,0 +1,113 @@
+"""Refusing questions far from everything the explainer was trained to answer.
+
+The answer head learns to refuse the unanswerable questions it was shown; a question unlike
+any training question ("what's the weather on Mars?") may still land on some answer with
+confidence. So the question's sentence embedding (MiniLM, normalised) is compared with
+those of the answerable training questions: its largest cosine similarity `s` says how
+far it is from every template.
+
+Calibration: a fresh paraphrase of an answerable template must stay answerable, so the
+similarities a new phrasing reaches are estimated leaving each template out: every
+answerable training question's largest similarity to the questions of *other* templates.
+The unanswerable training questions give the other side. A logistic curve
+`p_far(s) = sigmoid(a * (s0 - s))` is fitted to both (classes weighted equally, an L2 pull
+on `a`), and at answer time the refusal's probability becomes
+`p_refuse + (1 - p_refuse) * p_far`, the other answers scaled by `1 - p_far`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+REFUSAL = "I can't tell that from what the car sees."
+
+
+@dataclass(frozen=True)
+class RefusalModel:
+    questions: tuple[str, ...]
+    """The answerable training questions (distinct)."""
+    embeddings: np.ndarray
+    """Their sentence embeddings (N, 384), normalised."""
+    a: float
+    s0: float
+    answer_index: int
+    """The refusal's index among the model's answers."""
+    calibration: dict
+
+    def similarity(self, qvec: torch.Tensor | np.ndarray) -> np.ndarray:
+        q = np.asarray(qvec, dtype=np.float32)
+        return (q @ self.embeddings.T).max(axis=1)
+
+    def p_far(self, qvec: torch.Tensor | np.ndarray) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-self.a * (self.s0 - self.similarity(qvec))))
+
+    def apply(self, probs: np.ndarray, qvec: torch.Tensor | np.ndarray) -> np.ndarray:
+        """Calibrated answer probabilities (N, answers) with the far questions' refusal."""
+        far = self.p_far(qvec)[:, None]
+        out = probs * (1.0 - far)
+        out[:, self.answer_index] += far[:, 0]
+        return out
+
+    def to_dict(self) -> dict:
+        return {"questions": list(self.questions),
+                "embeddings": torch.from_numpy(self.embeddings.astype(np.float16)),
+                "a": self.a, "s0": self.s0, "answer_index": self.answer_index,
+                "calibration": self.calibration}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RefusalModel:
+        emb = d["embeddings"]
+        emb = emb.float().numpy() if isinstance(emb, torch.Tensor) else np.asarray(emb)
+        return cls(tuple(d["questions"]), emb.astype(np.float32), float(d["a"]),
+                   float(d["s0"]), int(d["answer_index"]), dict(d.get("calibration", {})))
+
+
+def _logistic(s: np.ndarray, y: np.ndarray, l2: float = 1e-5, steps: int = 200
+              ) -> tuple[float, float]:
+    """Fit p(y=1 | s) = sigmoid(w * s + b), classes weighted equally; returns (a, s0) with
+    w = -a, b = a * s0."""
+    x = np.stack([s, np.ones_like(s)], axis=1)
+    wts = np.where(y == 1, 0.5 / max(y.sum(), 1), 0.5 / max((1 - y).sum(), 1))
+    theta = np.zeros(2)
+    for _ in range(steps):  # Newton's method on the weighted, L2-pulled log loss
+        p = 1.0 / (1.0 + np.exp(-(x @ theta)))
+        g = x.T @ (wts * (p - y)) + l2 * np.array([theta[0], 0.0])
+        h = (x * (wts * p * (1 - p))[:, None]).T @ x + l2 * np.diag([1.0, 0.0]) + 1e-9
+        step = np.linalg.solve(h, g)
+        theta -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    a = -theta[0]
+    return float(a), float(theta[1] / a) if a else 0.0
+
+
+def fit_refusal(questions: list[str], templates: list[str], answerable: list[bool],
+                embed, answers: list[str]) -> RefusalModel | None:
+    """From the training questions (each with its template, and whether it is answerable);
+    `embed`: questions -> normalised embeddings. None when the data has no refusal answer or
+    no unanswerable question to calibrate against."""
+    if REFUSAL not in answers or all(answerable) or not any(answerable):
+        return None
+    seen: dict[str, tuple[str, bool]] = {}
+    for q, t, ok in zip(questions, templates, answerable, strict=True):
+        seen.setdefault(q, (t, ok))
+    qs = sorted(seen)
+    emb = np.asarray(embed(qs), dtype=np.float32)
+    tmpl = np.array([seen[q][0] for q in qs])
+    ok = np.array([seen[q][1] for q in qs])
+    sim = emb @ emb[ok].T
+    loo = np.array([sim[i][tmpl[ok] != tmpl[i]].max() if (tmpl[ok] != tmpl[i]).any()
+                    else 1.0 for i in range(len(qs))])
+    # Answerable: their nearest other template; unanswerable: the nearest answerable one.
+    s = np.where(ok, loo, sim.max(axis=1))
+    a, s0 = _logistic(s.astype(np.float64), (~ok).astype(np.float64))
+    cal = {"answerable_questions": int(ok.sum()), "unanswerable_questions": int((~ok).sum()),
+           "answerable_similarity_min": float(s[ok].min()),
+           "answerable_similarity_p05": float(np.quantile(s[ok], 0.05)),
+           "unanswerable_similarity_max": float(s[~ok].max()),
+           "threshold": s0, "slope": a}
+    return RefusalModel(tuple(np.array(qs)[ok].tolist()), emb[ok], a, s0,
+                        answers.index(REFUSAL), cal)

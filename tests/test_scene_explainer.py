@@ -1,0 +1,179 @@
+"""The scene explainer on real recorded traffic frames: it answers each family from the
+frame and the question, points at the object, refuses what it cannot tell, and its cause
+answers are checked on frames re-rendered without their cause."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import one_torch_thread
+from whydrive.dataset.scene import FAMILIES, REFUSAL
+from whydrive.drivelog.reader import DriveLog
+from whydrive.vqa.counterfactual import Intervention, replay_interventions
+from whydrive.vqa.data import read_split
+from whydrive.vqa.encoders import load_rgb
+from whydrive.vqa.grounding import GridGeometry, cell_targets, decode, iou, pointing_hit
+from whydrive.vqa.refusal import fit_refusal
+
+
+@pytest.fixture(scope="module")
+def scene_model(scene, tmp_path_factory):
+    """A grounding strong model (the scene defaults, on a small input) trained on the
+    scene dataset's train split."""
+    from whydrive.vqa.train import config_for, train_config_for, train_vqa
+
+    _, ds, _ = scene
+    out = tmp_path_factory.mktemp("scene-model") / "m"
+    with one_torch_thread():
+        train_vqa(ds, out, config_for("strong", ds, input_hw=(128, 224)),
+                  train_config_for("strong", ds, epochs=12, patience=12, lr=2e-3,
+                                   batch_size=32), progress=False)
+    return out
+
+
+def test_grid_geometry_targets_and_decoding_round_trip():
+    geo = GridGeometry((480, 640), 0.2, (8, 14))
+    box = (300.0, 250.0, 340.0, 290.0)
+    g = geo.to_grid(box)
+    assert np.allclose(geo.to_frame(g), box)
+    weights, reg = cell_targets(g, geo.grid_hw)
+    assert weights.sum() == pytest.approx(1.0) and (weights > 0).sum() <= 4
+    k = int(weights.argmax())
+    # A perfect pointer and box head at the best cell give the box back.
+    ground = np.full((1, 8 * 14), -10.0, dtype=np.float32)
+    ground[0, k] = 10.0
+    import torch
+
+    ev = decode(torch.from_numpy(ground), torch.from_numpy(reg[None]),
+                torch.tensor([5.0]), geo)[0]
+    assert iou(ev.box, box) > 0.99 and pointing_hit(ev.point, box, 0.0)
+    assert ev.heat.shape == (8, 14) and ev.p_object > 0.99
+    # Cut off by the crop: nothing of the box is in the encoder's view.
+    assert geo.to_grid((10.0, 0.0, 50.0, 80.0)) is None
+    assert not pointing_hit((0.0, 0.0), box) and pointing_hit((290.0, 245.0), box)
+
+
+def test_refusal_calibration_on_the_sentence_encoder():
+    from whydrive.vqa.encoders import SentenceEmbeddings
+
+    emb = SentenceEmbeddings()
+    qs = ["Why is the car stopping?", "What makes the car stopping?", "Is there a car ahead?",
+          "Is a car in front of us?", "How many cars can you see?", "How many cars are visible?",
+          "What colour is the traffic light ahead?", "Is there a pedestrian on the road?",
+          "What is the driver's name?", "Will it rain tomorrow?", "asdfgh qwerty?"]
+    answerable = [True] * 8 + [False] * 3
+    model = fit_refusal(qs, qs, answerable, lambda x: emb(x).numpy(),
+                        ["Yes.", REFUSAL, "No."])
+    cal = model.calibration
+    assert cal["unanswerable_similarity_max"] < model.s0 < cal["answerable_similarity_min"] + 0.05
+    far = model.p_far(emb(["What is the capital of France?", "Is there a car in front?"]))
+    assert far[0] > 0.5 > far[1]
+    p = model.apply(np.array([[0.9, 0.05, 0.05]]), emb(["What is the capital of France?"]))
+    assert p.sum() == pytest.approx(1.0) and p[0].argmax() == 1
+    # No unanswerable question to calibrate on: no refusal model.
+    assert fit_refusal(qs[:3], qs[:3], [True] * 3, lambda x: emb(x).numpy(),
+                       [REFUSAL]) is None
+
+
+def test_scene_evaluation_reports_families_grounding_and_refusals(scene, scene_model):
+    from whydrive.vqa.scene_eval import evaluate_scene
+
+    _, ds, _ = scene
+    res = evaluate_scene(scene_model, ds, "test", baselines=False, progress=False)
+    items = read_split(ds, "test")
+    fams = {it.family for it in items}
+    assert set(res["per_family"]) == fams and fams <= set(FAMILIES)
+    for row in res["per_family"].values():
+        assert 0 <= row["accuracy"] <= 1 and 0 <= row["majority"] <= 1 and "ece" in row
+    assert sum(r["n"] for r in res["per_family"].values()) == len(items)
+    g = res["grounding"]
+    assert g["questions"] == sum(it.box is not None for it in items) > 0
+    assert 0 <= g["pointing_strict"] <= g["pointing"] <= 1
+    # Trained on these templates, the unanswerable ones are refused, the rest mostly not.
+    assert res["refusal"]["unanswerable_refused"] > 0.9
+    assert res["refusal"]["answerable_refused"] < 0.2
+    # On the frames it learnt from, better than each family's majority answer: the answers
+    # use the frame (400 frames are too few to ask that of town02's).
+    fit = evaluate_scene(scene_model, ds, "train", baselines=False, progress=False)
+    train = read_split(ds, "train")
+    maj = np.mean([fit["per_family"][it.family]["majority"] for it in train])
+    assert fit["accuracy"] > maj + 0.1
+
+
+def test_explainer_answers_by_question_points_and_refuses(scene, scene_model):
+    from whydrive.vqa.explainer import Explainer
+
+    _, ds, _ = scene
+    ex = Explainer(scene_model)
+    items = [it for it in read_split(ds, "test") if it.box is not None]
+    it = items[0]
+    frame, prev = load_rgb(ds / it.image), load_rgb(ds / it.prev_image)
+    qs = ["How many cars can you see?", "Is there a car ahead?", "What is the driver's name?",
+          "What is the capital of France?"]
+    p, ev = ex.answer([frame] * 4, qs, [prev] * 4)
+    top = [ex.answers[i] for i in p.argmax(1)]
+    assert top[0] in ("0.", "1.", "2.", "3 or more.") and top[1] in ("Yes.", "No.")
+    assert top[2] == REFUSAL and top[3] == REFUSAL
+    assert np.allclose(p.sum(1), 1.0, atol=1e-5)
+    for e in ev:
+        assert e.heat.sum() == pytest.approx(1.0, abs=1e-4)
+        x0, y0, x1, y1 = e.box
+        assert 0 <= x0 <= x1 <= frame.shape[1] and 0 <= y0 <= y1 <= frame.shape[0]
+
+
+def test_replay_renders_the_logged_frame_and_removes_only_the_actor(scene):
+    drives, _, _ = scene
+    log = DriveLog(drives[0])
+    pick = None
+    for rec in log.episodes:
+        a = log.actors(rec["episode"])
+        seen = a[(a.visible > 0.8) & (a.visible_px > 400)]
+        if len(seen):
+            pick = seen.iloc[0]
+            break
+    assert pick is not None, "no well visible actor in the test drives"
+    ep, fr, actor = int(pick.episode), int(pick.frame), int(pick.actor)
+    iv = Intervention("remove", actor)
+    (out,) = list(replay_interventions(drives[0], {ep: {fr: [iv]}}))
+    assert out.logged_diff < 3.0  # the replay is the recording, up to JPEG's rounding
+    diff = np.abs(out.variants[iv].astype(int) - out.original).sum(2) > 0
+    assert diff.any()
+    x0, y0, x1, y1 = (int(v) for v in (pick.x0, pick.y0, pick.x1, pick.y1))
+    inside = diff[max(0, y0 - 4):y1 + 5, max(0, x0 - 4):x1 + 5].sum()
+    assert inside / diff.sum() > 0.95
+    with pytest.raises(ValueError, match="no episode 999"):
+        list(replay_interventions(drives[0], {999: {0: [iv]}}))
+    with pytest.raises(ValueError, match="expected remove or green"):
+        Intervention("paint", 1)
+
+
+def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, tmp_path):
+    from whydrive.cli import app
+
+    drives, ds, _ = scene
+    r = CliRunner().invoke(app, ["vqa", "evaluate", "--model", str(scene_model), "--data",
+                                 str(ds), "--no-baselines", "--json", "--out",
+                                 str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert "per_family" in res and "grounding" in res and "cause_confusion" in res
+    assert (tmp_path / "rep" / "report.md").read_text().count("| ") > 10
+    r = CliRunner().invoke(app, ["vqa", "faithfulness", "--model", str(scene_model),
+                                 "--drives", str(drives[1]), "--protocol", "scene",
+                                 "--every", "4", "--json", "--out", str(tmp_path / "f")])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert 0 <= res["cause_agreement"] <= 1 and res["frames"] > 0
+    assert "maneuver" in res and "mirror_swap_rate" in res["maneuver"]
+    cf = res.get("counterfactual")
+    if cf:  # the expert's drives here may hold no actor or light cause
+        assert cf["replay_logged_diff_max"] < 3.0
+        assert cf["frames_cause_in_view"] <= cf["frames"]
+    r = CliRunner().invoke(app, ["vqa", "faithfulness", "--model", str(scene_model),
+                                 "--drives", str(drives[1]), "--protocol", "causes",
+                                 "--out", str(tmp_path / "g")])
+    assert r.exit_code == 2 and "--protocol" in r.output

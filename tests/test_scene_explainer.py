@@ -8,9 +8,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import one_torch_thread
 from typer.testing import CliRunner
 
-from conftest import one_torch_thread
 from whydrive.dataset.scene import FAMILIES, REFUSAL
 from whydrive.drivelog.reader import DriveLog
 from whydrive.vqa.counterfactual import Intervention, replay_interventions
@@ -177,3 +177,59 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
                                  "--drives", str(drives[1]), "--protocol", "causes",
                                  "--out", str(tmp_path / "g")])
     assert r.exit_code == 2 and "--protocol" in r.output
+
+
+def test_dashboard_in_traffic_points_suggests_and_logs_scene_fields(scene_model, tmp_path):
+    import sqlite3
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from whydrive.serve import forensic
+    from whydrive.serve.app import create_app
+    from whydrive.serve.questions import SCENE_ACTION
+
+    db = tmp_path / "f.db"
+    app = create_app("expert", scene_model, "town01", db, traffic="busy")
+    with TestClient(app) as c:
+        deadline = time.monotonic() + 90
+        while c.get("/api/state").json().get("frames", 0) < 3 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        state = c.get("/api/state").json()
+        assert state["traffic"] == "busy" and SCENE_ACTION in state["suggested"]
+        assert "longitudinal_action" in state
+        for q, fam in (("Why is the car stopping?", "cause"),
+                       ("How many cars can you see?", "count"),
+                       ("What is the capital of France?", None)):
+            r = c.post("/api/ask", json={"question": q})
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert body["family"] == fam
+            if fam is None:
+                assert body["answer"] == REFUSAL and body["agree"] is None
+            if body["box"] is not None:
+                x0, y0, x1, y1 = body["box"]
+                assert 0 <= x0 <= x1 <= 640 and 0 <= y0 <= y1 <= 480
+                assert c.get(f"/api/frames/{body['frame']['file']}").status_code == 200
+        assert c.get("/api/frames/../f.db").status_code == 404
+        # The automatic explanation fires on the first action of the drive.
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            auto = [x for x in c.get("/api/log").json() if x["kind"] == "auto"]
+            if auto:
+                break
+            time.sleep(0.3)
+        assert auto and auto[0]["question"] in (SCENE_ACTION, *(
+            f"Why is the car {v}?" for v in ("stopping", "slowing down", "waiting",
+                                             "moving off")))
+        assert {"family", "cause", "actor_id", "box", "logged_cause"} <= set(auto[0])
+    ok, msg = forensic.verify(db)
+    assert ok, msg
+    # The chain covers the scene fields: editing one breaks it.
+    with sqlite3.connect(db) as conn:
+        n = conn.execute("UPDATE records SET body = replace(body, '\"family\":\"count\"', "
+                         "'\"family\":\"cause\"') WHERE body LIKE '%\"family\":\"count\"%'"
+                         ).rowcount
+    assert n == 1
+    ok, msg = forensic.verify(db)
+    assert (not ok and "edited" in msg) or "hash" in msg

@@ -1018,10 +1018,15 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
                                                         "at shutdown)"),
               witness_out: Path = typer.Option(None, "--witness-out",
                                                help="append each signed head to this file "
-                                                    "(keep it on another machine or disk)")
+                                                    "(keep it on another machine or disk)"),
+              traffic: str = typer.Option("none", "--traffic",
+                                          help="none, light or busy: lights, cars and "
+                                               "pedestrians in the live drive (ask a scene "
+                                               "model about them)")
               ) -> None:
     """The passenger dashboard: live view, questions and answers, signed forensic log."""
     _within("--port", port, 1, 65535)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
     _out_file("--db", db)
     _at_least("--checkpoint-every", checkpoint_every, 1)
     if key is not None and key.is_dir():
@@ -1044,7 +1049,8 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
     try:
         # Port, log and town are checked first (cheap), then the models as they load.
         serve(agent or str(_default_agent()), model, town, host=host, port=port, db=db,
-              drive=drive, key=key, checkpoint_every=checkpoint_every, witness=witness_out)
+              drive=drive, key=key, checkpoint_every=checkpoint_every, witness=witness_out,
+              traffic=traffic)
     except ValueError as e:
         _fail(f"--port: {e}" if str(e).startswith(("port ", "host ")) else str(e))
 

@@ -16,6 +16,7 @@ import asyncio
 import io
 import json
 import logging
+import re
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -29,7 +30,7 @@ from fastapi.staticfiles import StaticFiles
 from PIL import Image
 from pydantic import BaseModel, Field, field_validator
 
-from whydrive.serve.engine import SUGGESTED_QUESTIONS, Answerer, LiveDrive, Snapshot, jpeg
+from whydrive.serve.engine import Answerer, LiveDrive, Snapshot, jpeg
 from whydrive.serve.forensic import DEFAULT_CHECKPOINT_EVERY, ForensicLog
 from whydrive.serve.signing import Signer, default_key_path, load_or_create_key, pub_path
 
@@ -60,7 +61,17 @@ class AskResponse(BaseModel):
     answer: str
     top5: list[TopAnswer]
     action: str = Field(description="the maneuver the car was performing when asked")
-    agree: bool = Field(description="the top answer names the maneuver the car performs")
+    agree: bool | None = Field(description="the top answer names the maneuver the car "
+                               "performs (a scene model's cause answer: the cause the drive "
+                               "found); null when the answer names neither")
+    family: str | None = Field(None, description="scene models: the question's family")
+    cause: str | None = Field(None, description="scene models: the cause the answer names")
+    box: list[float] | None = Field(None, description="scene models: x0, y0, x1, y1 (frame "
+                                    "pixels) of the object the answer is about")
+    actor_id: int | None = Field(None, description="scene models: the actor in view that "
+                                 "box is (-1: none)")
+    longitudinal_action: str | None = None
+    logged_cause: str | None = None
     answer_action: str | None
     unknown_words: list[str]
     seq: int = Field(description="the forensic record of this answer")
@@ -153,7 +164,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
                seed: int = 0, torch_threads: int | None = 1,
                key_path: str | Path | None = None,
                checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
-               witness_out: str | Path | None = None) -> FastAPI:
+               witness_out: str | Path | None = None, traffic: str = "none") -> FastAPI:
     """The dashboard app. Threads start with the app's lifespan (uvicorn or `with
     TestClient(app)`) and stop with it. `torch_threads`: torch's intra-op threads while the
     app runs; 1 by default because the encoder, the answer head and the renderer already
@@ -194,7 +205,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
         ans = Answerer(explainer, log, frames_dir, encode_interval_s)
         live = LiveDrive(town, make_driver, ans.offer, ans.explain_now, width, height,
                          appearance=appearance, seed=seed,
-                         prev_offset_s=explainer.prev_offset_s)
+                         prev_offset_s=explainer.prev_offset_s, traffic=traffic)
         state.update(log=log, ans=ans, live=live)
         ans.start()
         live.start()
@@ -232,7 +243,10 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
         lv = live()
         snap = lv.latest
         out: dict[str, Any] = {"paused": lv.paused.is_set(), "frames": lv.frames_rendered,
-                               "error": lv.error, "suggested": list(SUGGESTED_QUESTIONS),
+                               "error": lv.error,
+                               "suggested": state["ans"].suggestions(
+                                   snap.info if snap is not None else None),
+                               "traffic": traffic,
                                "checkpoint": explainer.checkpoint_hash,
                                "replay": replay is not None,
                                "answerer": dict(state["ans"].stats)}
@@ -254,6 +268,14 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
             raise HTTPException(503, "no frame yet")
         return Response(snap.jpeg, media_type="image/jpeg",
                         headers={"X-Frame-Id": str(snap.frame_id), "Cache-Control": "no-store"})
+
+    @app.get("/api/frames/{name}", responses={200: {"content": {"image/jpeg": {}}}})
+    async def logged_frame(name: str) -> FileResponse:
+        """A frame an answer was computed on, by the `file` of its record's frame reference
+        (its SHA-256 and .jpg): where the answer's box is drawn."""
+        if not re.fullmatch(r"[0-9a-f]{64}\.jpg", name) or not (frames_dir / name).is_file():
+            raise HTTPException(404, "no such logged frame")
+        return FileResponse(frames_dir / name, media_type="image/jpeg")
 
     @app.get("/api/stream.mjpg")
     async def stream() -> StreamingResponse:
@@ -436,7 +458,7 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
           port: int = 8000, db: str | Path = "forensic.db",
           drive: str | Path | None = None, key: str | Path | None = None,
           checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
-          witness: str | Path | None = None) -> None:
+          witness: str | Path | None = None, traffic: str = "none") -> None:
     """Run the dashboard with uvicorn until interrupted (bound to localhost by default: the
     page has no authentication). Bad inputs raise ValueError before anything is served.
     uvicorn runs the app's shutdown on SIGINT and SIGTERM, which writes the last checkpoint;
@@ -446,7 +468,7 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
     check_startup(town, host, port, db, key=key, witness=witness,
                   checkpoint_every=checkpoint_every)
     app = create_app(agent, model, town, db, drive, key_path=key,
-                     checkpoint_every=checkpoint_every, witness_out=witness)
+                     checkpoint_every=checkpoint_every, witness_out=witness, traffic=traffic)
     # uvloop and httptools (C) instead of asyncio and h11 (pure Python), and no access log:
     # on 2 cores the event loop's own work per request is what 20 passengers wait for.
     uvicorn.run(app, host=host, port=port, log_level="info", loop="uvloop", http="httptools",

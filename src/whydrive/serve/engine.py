@@ -38,11 +38,17 @@ from PIL import Image
 
 from whydrive.dataset.protocols import maneuver_of_answer
 from whydrive.serve.forensic import ForensicLog
+from whydrive.serve.questions import (
+    MANEUVER_AUTO,
+    MANEUVER_SUGGESTED,
+    auto_question,
+    scene_fields,
+    suggestions,
+)
 from whydrive.vqa.explainer import Explainer
 
-AUTO_QUESTION = "Why is the car doing this?"
-SUGGESTED_QUESTIONS = ("Why is the car doing this?", "What is the car doing?",
-                       "What is the road ahead like?")
+AUTO_QUESTION = MANEUVER_AUTO
+SUGGESTED_QUESTIONS = MANEUVER_SUGGESTED
 MAX_BATCH = 64
 
 
@@ -82,7 +88,9 @@ class Snapshot:
                 "speed_mps": _finite(float(i["speed_mps"])),
                 "steering": _finite(float(i["steering"])),
                 "throttle": _finite(float(i["throttle"])),
-                "action": str(i["maneuver"])}
+                "action": str(i["maneuver"]),
+                **({"longitudinal_action": str(i["longitudinal_action"])}
+                   if "longitudinal_action" in i else {})}
 
     def frame_ref(self) -> dict[str, Any]:
         return {"id": self.frame_id, "source": self.source, "episode": self.episode,
@@ -132,6 +140,7 @@ class Answerer:
                          threading.Thread(target=self._encode_loop, name="vqa-encode",
                                           daemon=True)]
         self.need_prev = explainer.config.reads_prev_frame
+        self.scene = explainer.protocol == "scene"
         self.stats = {"batches": 0, "answers": 0, "head_s": 0.0, "log_s": 0.0, "encodes": 0,
                       "encode_s": 0.0}
         """Running totals, shown by /api/state, to see where an answer's time goes."""
@@ -193,7 +202,8 @@ class Answerer:
                 self.latest = enc
                 self._ready.set()
                 last = time.monotonic()
-                self.submit(AUTO_QUESTION, "auto", at=enc.snap, features=enc)
+                self.submit(auto_question(self.scene, enc.snap.info), "auto", at=enc.snap,
+                            features=enc)
                 self._enc_wake.set()  # more automatic ones may be queued
             elif pending is not None:
                 self.latest = self.encode(*pending)
@@ -214,13 +224,20 @@ class Answerer:
 
     def probabilities(self, feats: list[Encoded], questions: list[str]) -> np.ndarray:
         """Explainer.probabilities from precomputed features."""
-        return self.ex.from_features(
+        return self.answers(feats, questions)[0]
+
+    def answers(self, feats: list[Encoded], questions: list[str]):
+        """(probabilities, evidence or None) from precomputed features."""
+        return self.ex.answer_features(
             torch.cat([f.pooled for f in feats]), torch.cat([f.grid for f in feats]),
             torch.cat([f.prev_grid for f in feats]) if self.need_prev else None, questions)
 
+    def suggestions(self, info: dict[str, Any] | None) -> list[str]:
+        return suggestions(self.scene, info)
+
     def _answer_loop(self) -> None:
         if self.ex.sentences is not None:  # load MiniLM now, not on the first passenger's time
-            self.ex.sentences(list(SUGGESTED_QUESTIONS))
+            self.ex.sentences(list(self.suggestions(None)))
         while True:
             job = self._jobs.get()
             if job is None:
@@ -245,18 +262,19 @@ class Answerer:
                 uniq = list(dict.fromkeys(keys))
                 first = {k: i for i, k in reversed(list(enumerate(keys)))}
                 t0 = time.perf_counter()
-                p_uniq = self.probabilities([feats[first[k]] for k in uniq],
-                                            [k[1] for k in uniq])
+                p_uniq, ev_uniq = self.answers([feats[first[k]] for k in uniq],
+                                               [k[1] for k in uniq])
                 row = {k: i for i, k in enumerate(uniq)}
                 probs = [p_uniq[row[k]] for k in keys]
+                evidence = [ev_uniq[row[k]] if ev_uniq is not None else None for k in keys]
                 t1 = time.perf_counter()
             except Exception as e:  # every waiting client gets the error, the loop lives on
                 for j in jobs:
                     j.future.set_exception(e)
                 continue
             try:
-                recs = self.log.append_many([self._record(j, f, p) for j, f, p in
-                                             zip(jobs, feats, probs, strict=True)])
+                recs = self.log.append_many([self._record(j, f, p, e) for j, f, p, e in
+                                             zip(jobs, feats, probs, evidence, strict=True)])
             except Exception as e:
                 for j in jobs:
                     j.future.set_exception(e)
@@ -269,20 +287,31 @@ class Answerer:
             st["head_s"] += t1 - t0
             st["log_s"] += time.perf_counter() - t1
 
-    def _record(self, job: _Job, feat: Encoded, p: np.ndarray) -> dict[str, Any]:
+    def _record(self, job: _Job, feat: Encoded, p: np.ndarray, evidence=None
+                ) -> dict[str, Any]:
         top = np.argsort(-p)[:5]
         top5 = [{"answer": self.ex.answers[i], "p": round(float(p[i]), 6)} for i in top]
         at = job.at or feat.snap
         state = at.state()
         named = maneuver_of_answer(top5[0]["answer"])
+        agree: bool | None = named is not None and named.value == state["action"]
         rec = {"t_s": round(time.time(), 6),
                "time": datetime.now(UTC).isoformat(timespec="milliseconds"),
                "kind": job.kind, **state, "question": job.question,
                "unknown_words": self.ex.unknown_words(job.question),
                "answer": top5[0]["answer"], "top5": top5,
-               "answer_action": named.value if named else None,
-               "agree": named is not None and named.value == state["action"],
-               "checkpoint": self.ex.checkpoint_hash, "frame": feat.snap.frame_ref()}
+               "answer_action": named.value if named else None}
+        if self.scene:
+            # Family, cause, box and actor of the answer; the box is of the frame the answer
+            # was computed on (`frame`), whose actors are the ones it may name.
+            sc = scene_fields(job.question, top5[0]["answer"], evidence, feat.snap.info)
+            rec.update(sc)
+            if sc["cause"] is not None and at.info.get("cause") is not None:
+                agree = sc["cause"] == at.info["cause"]
+            elif named is None:
+                agree = None  # the answer names neither a maneuver nor a cause
+        rec.update(agree=agree, checkpoint=self.ex.checkpoint_hash,
+                   frame=feat.snap.frame_ref())
         return rec
 
 
@@ -294,8 +323,12 @@ class LiveDrive(threading.Thread):
                  Snapshot | None], None], on_maneuver: Callable[[Snapshot, Snapshot | None],
                                                                 None],
                  width: int = 640, height: int = 480, render_every: int = 2,
-                 appearance: str = "noon", seed: int = 0, prev_offset_s: float = 0.1) -> None:
+                 appearance: str = "noon", seed: int = 0, prev_offset_s: float = 0.1,
+                 traffic: str = "none") -> None:
+        """`on_maneuver` is called on each change of the maneuver and, in traffic, of the
+        longitudinal action (stopping, waiting, moving off, ...)."""
         super().__init__(name="live-drive", daemon=True)
+        self.traffic = traffic
         self.town, self.make_driver = town, make_driver
         self.on_frame, self.on_maneuver = on_frame, on_maneuver
         self.width, self.height, self.render_every = width, height, render_every
@@ -319,11 +352,16 @@ class LiveDrive(threading.Thread):
             raise
 
     def _run(self) -> None:
+        from whydrive.agent.causes import LongitudinalLabeller, probe_for
+        from whydrive.config import EnvConfig
+        from whydrive.drivelog.record import frame_causes
         from whydrive.env.town_env import TownDriveEnv
         from whydrive.sensors.camera import Camera
 
-        env = TownDriveEnv(self.town)
+        env = TownDriveEnv(self.town, EnvConfig(traffic=self.traffic))
         policy, reset = self.make_driver(env.config)
+        probe = probe_for(policy)
+        labeller = LongitudinalLabeller(env.config.dt_s * env.config.action_repeat)
         cam = Camera(env.town, self.width, self.height, appearance=self.appearance)
         dt = env.config.dt_s * env.config.action_repeat
         episode, frame_id = 0, 0
@@ -333,7 +371,8 @@ class LiveDrive(threading.Thread):
                 reset()
                 self.route = env.route
                 self._recent.clear()
-                maneuver, step, done = None, 0, False
+                labeller.reset()
+                maneuver, longitudinal, step, done = None, None, 0, False
                 next_t = time.monotonic()
                 while not done and not self.stopped.is_set():
                     if self.paused.is_set():
@@ -342,11 +381,18 @@ class LiveDrive(threading.Thread):
                         continue
                     obs, _, term, trunc, info = env.step(policy(obs))
                     done = term or trunc
-                    if step % self.render_every == 0 or info["maneuver"] != maneuver:
+                    lon = labeller.update(info["speed_mps"]) if env.traffic is not None \
+                        else None
+                    changed = info["maneuver"] != maneuver or lon != longitudinal
+                    if step % self.render_every == 0 or changed:
                         frame_id += 1
-                        frame = cam.render(info["x"], info["y"], info["yaw"])
-                        snap = Snapshot(frame_id, frame, jpeg(frame), dict(info),
-                                        episode=episode)
+                        info = dict(info)
+                        if env.traffic is None:
+                            frame = cam.render(info["x"], info["y"], info["yaw"])
+                        else:
+                            frame = self._traffic_frame(cam, env, info, obs, lon, probe,
+                                                        frame_causes)
+                        snap = Snapshot(frame_id, frame, jpeg(frame), info, episode=episode)
                         want = step - self.prev_offset_s / dt
                         prev = min(self._recent, key=lambda r: (abs(r[0] - want), r[0]),
                                    default=(0, None))[1]
@@ -355,8 +401,8 @@ class LiveDrive(threading.Thread):
                             self.latest = snap
                             self.frames_rendered += 1
                             self.cond.notify_all()
-                        if info["maneuver"] != maneuver:
-                            maneuver = info["maneuver"]
+                        if changed:
+                            maneuver, longitudinal = info["maneuver"], lon
                             self.on_maneuver(snap, prev)
                         else:
                             self.on_frame(snap, prev)
@@ -370,3 +416,24 @@ class LiveDrive(threading.Thread):
                 episode += 1
         finally:
             cam.close()
+            env.close()
+
+    @staticmethod
+    def _traffic_frame(cam, env, info: dict, obs, longitudinal: str, probe, frame_causes
+                       ) -> np.ndarray:
+        """Render with the traffic; adds to `info` the longitudinal action, its cause (by
+        intervention on the driver, as a recorded drive logs it) and the actors in view
+        with their boxes (what a scene answer's box is matched against)."""
+        from whydrive.dataset.scene import VISIBLE_MIN, VISIBLE_PX_MIN
+
+        tr = env.traffic
+        cap = cam.capture(info["x"], info["y"], info["yaw"], tr.actors(), tr.lights(),
+                          tr.crossings)
+        info.update(frame_causes(probe, obs, info, longitudinal, env.config))
+        a, b = info["actors"], cap.actors
+        seen = np.flatnonzero(b.in_view & np.asarray(a["active"]) & (b.visible >= VISIBLE_MIN)
+                              & (b.visible_px >= VISIBLE_PX_MIN))
+        info["visible_actors"] = [{"id": int(a["id"][i]), "kind": str(a["kind"][i]),
+                                   "box": [float(v) for v in b.box[i]]} for i in seen]
+        info.pop("actors", None)  # arrays of every actor: not for the snapshot
+        return cap.image

@@ -21,7 +21,7 @@ from whydrive.vqa.onnx_encoder import (
     make_runtime_image_encoder,
     make_runtime_sentences,
 )
-from whydrive.vqa.refusal import RefusalModel
+from whydrive.vqa.refusal import REFUSAL, RefusalModel
 from whydrive.vqa.train import CHECKPOINT_FILE, load_checkpoint
 
 
@@ -58,6 +58,10 @@ class Explainer:
             self.model, (int(ckpt["image_channels"]), *map(int, ckpt["grid_hw"])), runtime)
         self.refusal = RefusalModel.from_dict(ckpt["refusal"]) if ckpt.get("refusal") \
             else None
+        # The questions it was trained on: "scene" (families of questions about traffic)
+        # or a maneuver protocol. Checkpoints before the field: a scene one refuses.
+        self.protocol = ckpt.get("protocol") or ("scene" if REFUSAL in self.answers
+                                                 else "maneuver")
         self.geometry = GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top,
                                      tuple(ckpt["grid_hw"])) if self.grounding else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir

@@ -483,6 +483,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
             "history": history, "best_epoch": best_epoch, "members": tcfg.members,
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
             "frame_hw": list(frame_hw), "refusal": _refusal(items, answers, sentences),
+            "protocol": _dataset_info(data).get("protocol"),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)

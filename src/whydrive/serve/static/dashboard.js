@@ -2,7 +2,32 @@
 // the forensic log; posts questions. No framework, so the page works offline from the car.
 "use strict";
 const $ = (id) => document.getElementById(id);
-let frameId = -1, frames = 0, stamps = [], logSince = null, lastSeq = 0;
+let frameId = -1, frames = 0, stamps = [], logSince = null, lastSeq = 0, replayReady = false;
+let boxTimer = null;
+
+// Place a box given in frame pixels (the model's frame: rec.frame) over an image shown at
+// another size.
+function placeBox(el, img, box, label, frameW = 640, frameH = 480) {
+  const sx = img.clientWidth / frameW, sy = img.clientHeight / frameH;
+  el.style.left = `${box[0] * sx}px`; el.style.top = `${box[1] * sy}px`;
+  el.style.width = `${Math.max(2, (box[2] - box[0]) * sx)}px`;
+  el.style.height = `${Math.max(2, (box[3] - box[1]) * sy)}px`;
+  el.querySelector("span").textContent = label;
+  el.hidden = false;
+}
+
+function boxLabel(rec) {
+  const what = rec.cause || rec.family || "evidence";
+  return rec.actor_id != null && rec.actor_id >= 0 ? `${what} (actor ${rec.actor_id})` : what;
+}
+
+// The live view shows the box of the newest answer about an object for a few seconds.
+function flashBox(rec) {
+  if (!rec.box) return;
+  placeBox($("camera-box"), $("camera"), rec.box, boxLabel(rec));
+  clearTimeout(boxTimer);
+  boxTimer = setTimeout(() => { $("camera-box").hidden = true; }, 2500);
+}
 
 async function frameLoop() {
   for (;;) {
@@ -41,15 +66,20 @@ async function stateLoop() {
       $("steering").textContent = s.steering.toFixed(2);
       $("action").textContent = s.action;
     }
-    if (!$("suggested").childElementCount) {
+    // Suggested questions follow the scene (a light ahead, stopping, someone crossing).
+    const want = JSON.stringify(s.suggested);
+    if ($("suggested").dataset.qs !== want) {
+      $("suggested").dataset.qs = want;
+      $("suggested").innerHTML = "";
       for (const q of s.suggested) {
         const b = document.createElement("button");
         b.type = "button"; b.textContent = q; b.className = "suggest";
         b.onclick = () => ask(q);
         $("suggested").appendChild(b);
       }
-      if (s.replay) setupReplay();
     }
+    if (s.replay && !replayReady) { replayReady = true; setupReplay(); }
+    if (s.longitudinal_action) $("action").textContent = `${s.longitudinal_action}, ${s.action}`;
   } catch (e) { /* the frame loop reports the connection */ }
   setTimeout(stateLoop, 250);
 }
@@ -64,8 +94,27 @@ function showAnswer(rec, box) {
   const act = box.querySelector("#answer-action, .answer-action");
   act.textContent = rec.action;
   const ag = box.querySelector("#agree, .agreement");
-  ag.textContent = rec.agree ? "agrees" : `DISAGREES (answer says ${rec.answer_action || "nothing"})`;
-  ag.className = rec.agree ? "agree" : "disagree";
+  if (rec.agree === null || rec.agree === undefined) {
+    ag.textContent = ""; ag.className = "";
+  } else if (rec.cause && rec.logged_cause) {
+    ag.textContent = rec.agree ? `agrees (cause: ${rec.logged_cause})` :
+      `DISAGREES (the drive found: ${rec.logged_cause})`;
+    ag.className = rec.agree ? "agree" : "disagree";
+  } else {
+    ag.textContent = rec.agree ? "agrees" : `DISAGREES (answer says ${rec.answer_action || "nothing"})`;
+    ag.className = rec.agree ? "agree" : "disagree";
+  }
+  const ev = box.querySelector("#evidence");
+  if (ev) {
+    ev.hidden = !rec.box;
+    if (rec.box) {
+      const img = $("evidence-frame");
+      $("evidence-text").textContent = `Where: ${boxLabel(rec)}, on frame ${rec.frame.id}`;
+      img.onload = () => placeBox($("evidence-box"), img, rec.box, boxLabel(rec));
+      img.src = `/api/frames/${rec.frame.file}`;
+      flashBox(rec);
+    }
+  }
   const unk = box.querySelector("#unknown");
   if (unk) unk.textContent = rec.unknown_words.length ?
     `Words the model does not know: ${rec.unknown_words.join(", ")}` : "";
@@ -101,10 +150,15 @@ async function logLoop(once) {
       lastSeq = r.seq;
       logSince = r.t_s;
       const tr = document.createElement("tr");
-      tr.className = r.agree ? "" : "bad";
+      tr.className = r.agree === false ? "bad" : "";
       tr.dataset.seq = r.seq;
-      for (const v of [r.seq, r.time.slice(11, 23), r.kind, r.action, r.question, r.answer,
-                       r.top5[0].p.toFixed(2), r.agree ? "yes" : "NO"]) {
+      if (r.kind === "auto" && once !== true) flashBox(r);
+      const about = [r.family, r.cause, r.actor_id >= 0 ? `actor ${r.actor_id}` : null]
+        .filter((x) => x).join(", ");
+      const action = r.longitudinal_action ? `${r.longitudinal_action}, ${r.action}` : r.action;
+      for (const v of [r.seq, r.time.slice(11, 23), r.kind, action, r.question, r.answer,
+                       about, r.top5[0].p.toFixed(2),
+                       r.agree === null || r.agree === undefined ? "–" : (r.agree ? "yes" : "NO")]) {
         const td = document.createElement("td"); td.textContent = v; tr.appendChild(td);
       }
       $("log").prepend(tr);

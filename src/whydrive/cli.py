@@ -696,6 +696,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                              "(default: strong 0.4, paper 0)"),
               input_hw: str = typer.Option(None, "--input-hw", help="encoder input HxW "
                                            "(default: strong 192x448, paper 192x256)"),
+              point_weight: float = typer.Option(None, "--point-weight", help="grounding "
+                                                 "models: weight of the pointer's loss beside "
+                                                 "the answer's (default 1)"),
               members: int = typer.Option(None, "--members", help="answer heads trained from "
                                           "successive seeds, answering with their mean "
                                           "probabilities (shared image features; default: "
@@ -714,6 +717,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         _at_least("--patience", patience, 0)
     if image_swap is not None:
         _within("--image-swap", image_swap, 0.0, 1.0)
+    if point_weight is not None and not 0 <= point_weight <= 100:
+        _fail(f"--point-weight is {point_weight}, expected a weight from 0 to 100")
     kw: dict = {}
     if crop_top is not None:
         _within("--crop-top", crop_top, 0.0, 1.0, high_open=True)
@@ -745,7 +750,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             ckpt = train_vqa(data, out, config_for(model, data, **kw),
                              train_config_for(model, data, split=split, seed=seed,
                                               epochs=epochs, members=members, lr=lr,
-                                              patience=patience, image_swap=image_swap))
+                                              patience=patience, image_swap=image_swap,
+                                              point_weight=point_weight))
         except ValueError as e:
             _fail(str(e))
     epoch = ckpt["best_epoch"]

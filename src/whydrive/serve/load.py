@@ -59,12 +59,19 @@ class _Connection:
         self.reader = self.writer = None
 
 
-async def _client(url: str, until: float, k: int, lat: list[float], errors: list[str]) -> None:
+SCENE_QUESTIONS = ("Why is the car stopping?", "What is the car doing?",
+                   "What colour is the light?", "How many cars can you see?",
+                   "Is there a pedestrian on the road?")
+"""What passengers ask a scene explainer (`--traffic`): the dashboard's scene suggestions."""
+
+
+async def _client(url: str, until: float, k: int, lat: list[float], errors: list[str],
+                  questions: tuple[str, ...] = SUGGESTED_QUESTIONS) -> None:
     conn = _Connection(url)
     i = k
     try:
         while time.monotonic() < until:
-            q = SUGGESTED_QUESTIONS[i % len(SUGGESTED_QUESTIONS)]
+            q = questions[i % len(questions)]
             i += 1
             t = time.perf_counter()
             try:
@@ -81,20 +88,21 @@ async def _client(url: str, until: float, k: int, lat: list[float], errors: list
 
 
 async def run_load(url: str = "http://127.0.0.1:8000", clients: int = 20,
-                   duration_s: float = 60.0) -> dict:
+                   duration_s: float = 60.0,
+                   questions: tuple[str, ...] = SUGGESTED_QUESTIONS) -> dict:
     """Run the load and return {clients, requests, errors, latency_ms_p50/p95/max}."""
     lat: list[float] = []
     errors: list[str] = []
     # One untimed question first: the server may still be loading its sentence encoder
     # or encoding its first frame, which is start-up time, not answer latency.
     first = _Connection(url)
-    status, body = await first.post_json("/api/ask", {"question": SUGGESTED_QUESTIONS[0]},
-                                         120.0)
+    status, body = await first.post_json("/api/ask", {"question": questions[0]}, 120.0)
     first.close()
     if status != 200:
         raise RuntimeError(f"{url}/api/ask answered {status}: {str(body)[:200]}")
     until = time.monotonic() + duration_s
-    await asyncio.gather(*(_client(url, until, k, lat, errors) for k in range(clients)))
+    await asyncio.gather(*(_client(url, until, k, lat, errors, questions)
+                           for k in range(clients)))
     a = np.asarray(lat) if lat else np.asarray([float("nan")])
     return {"clients": clients, "requests": len(lat) + len(errors), "errors": len(errors),
             "latency_ms_p50": round(float(np.percentile(a, 50)), 1),
@@ -102,7 +110,7 @@ async def run_load(url: str = "http://127.0.0.1:8000", clients: int = 20,
             "latency_ms_max": round(float(a.max()), 1), "first_errors": errors[:3]}
 
 
-def _serve(model: str, agent: str, town: str, port: int, db: str):
+def _serve(model: str, agent: str, town: str, port: int, db: str, traffic: str = "none"):
     """Start `whydrive serve` in its own process and wait until it shows a frame."""
     import subprocess
     import sys
@@ -112,7 +120,8 @@ def _serve(model: str, agent: str, town: str, port: int, db: str):
         Path(db + suffix).unlink(missing_ok=True)
     proc = subprocess.Popen([sys.executable, "-m", "whydrive.cli", "serve", "--agent", agent,
                              "--model", model, "--town", town, "--port", str(port),
-                             "--db", db], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                             "--db", db, "--traffic", traffic], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -146,13 +155,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--town", default="town02")
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--db", default="/tmp/whydrive-load.db")
+    ap.add_argument("--traffic", default="none", choices=("none", "light", "busy"),
+                    help="the live drive's traffic; with traffic the clients ask the scene "
+                         "questions (SCENE_QUESTIONS)")
     a = ap.parse_args(argv)
     if a.repeats < 1:
         ap.error(f"--repeats is {a.repeats}, expected at least 1")
-    proc = _serve(a.serve, a.agent, a.town, a.port, a.db) if a.serve else None
+    proc = _serve(a.serve, a.agent, a.town, a.port, a.db, a.traffic) if a.serve else None
+    questions = SCENE_QUESTIONS if a.traffic != "none" else SUGGESTED_QUESTIONS
     url = f"http://127.0.0.1:{a.port}" if proc else a.url
     try:
-        runs = [asyncio.run(run_load(url, a.clients, a.duration)) for _ in range(a.repeats)]
+        runs = [asyncio.run(run_load(url, a.clients, a.duration, questions))
+                for _ in range(a.repeats)]
     finally:
         if proc is not None:
             proc.terminate()

@@ -171,7 +171,7 @@ def baseline_model(model_dir: Path, data: Path, mcfg: ModelConfig, tcfg: TrainCo
     as the model."""
     from whydrive.config import to_dict
 
-    where = (model_dir if model_dir.is_dir() else model_dir.parent) / "baselines" / which
+    where = (model_dir.parent if model_dir.suffix == ".pt" else model_dir) / "baselines" / which
     if (where / "model.pt").exists():
         bm, b = load_checkpoint(where)
         if b["model_config"] == to_dict(mcfg) and b["train_config"] == to_dict(tcfg) and \

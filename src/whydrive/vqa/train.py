@@ -59,6 +59,12 @@ class TrainConfig:
     """Batches hold whole frames' questions (frames shuffled, then all their questions), so
     the strong model computes each frame's features once for all of them: the scene
     protocol asks ~5 questions a frame."""
+    point_weight: float = 1.0
+    """Grounding models: weight of the pointer's cross-entropy beside the answer's (1)."""
+    box_weight: float = 1.0
+    """Grounding models: weight of the box regression (smooth L1, grid cells)."""
+    objectness_weight: float = 0.2
+    """Grounding models: weight of the objectness (is the answer about an object)."""
     members: int = 1
     """Answer heads trained alike from seeds `seed`, `seed + 1`, ...; the model answers with
     their mean probabilities. They share the frozen image features, so each extra member
@@ -317,11 +323,7 @@ def _swap_images(batch: dict, share: float) -> None:
                                      batch[key][other], batch[key])
 
 
-GROUNDING_WEIGHTS = {"point": 1.0, "box": 1.0, "objectness": 0.2}
-"""Weights of the grounding losses beside the answer's cross-entropy (which has 1)."""
-
-
-def _loss(model: nn.Module, b: dict) -> torch.Tensor:
+def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
     """The answer's cross-entropy; with grounding also the pointer's cross-entropy against
     the box's cell shares, the box regression (smooth L1) in every cell the box covers and
     the objectness (whether the answer is about an object)."""
@@ -329,7 +331,7 @@ def _loss(model: nn.Module, b: dict) -> torch.Tensor:
         return F.cross_entropy(model(b), b["target"], ignore_index=-100)
     out = model.outputs(b)
     loss = F.cross_entropy(out["logits"], b["target"], ignore_index=-100)
-    loss = loss + GROUNDING_WEIGHTS["objectness"] * F.binary_cross_entropy_with_logits(
+    loss = loss + tcfg.objectness_weight * F.binary_cross_entropy_with_logits(
         out["objectness"], b["has_box"])
     m = b["has_box"] > 0
     if m.any():
@@ -338,7 +340,7 @@ def _loss(model: nn.Module, b: dict) -> torch.Tensor:
         l1 = F.smooth_l1_loss(out["box"][m], b["box_target"][m], reduction="none").sum(2)
         cover = (w > 0).float()
         box = ((cover * l1).sum(1) / cover.sum(1).clamp_min(1.0)).mean()
-        loss = loss + GROUNDING_WEIGHTS["point"] * point + GROUNDING_WEIGHTS["box"] * box
+        loss = loss + tcfg.point_weight * point + tcfg.box_weight * box
     return loss
 
 
@@ -373,7 +375,7 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
                         by_frame=tcfg.group_by_frame)
             if tcfg.image_swap > 0:
                 _swap_images(b, tcfg.image_swap)
-            loss = _loss(model, b)
+            loss = _loss(model, b, tcfg)
             opt.zero_grad()
             loss.backward()
             opt.step()

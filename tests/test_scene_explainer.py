@@ -173,6 +173,13 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
     if cf:  # the expert's drives here may hold no actor or light cause
         assert cf["replay_logged_diff_max"] < 3.0
         assert cf["frames_cause_in_view"] <= cf["frames"]
+    it = next(i for i in read_split(ds, "test") if i.box is not None)
+    r = CliRunner().invoke(app, ["vqa", "ask", "--model", str(scene_model), "--image",
+                                 str(ds / it.image), "--prev-image", str(ds / it.prev_image),
+                                 "--question", "What is the capital of France?", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["top5"][0]["answer"] == REFUSAL and "evidence" in res
     r = CliRunner().invoke(app, ["vqa", "faithfulness", "--model", str(scene_model),
                                  "--drives", str(drives[1]), "--protocol", "causes",
                                  "--out", str(tmp_path / "g")])

@@ -206,14 +206,15 @@ def _default_agent() -> Path:
     return paths.AGENT_DIR
 
 
-def _vqa_dir(model: Path | None, flag: str = "--model") -> Path:
-    """`model`, or the committed explainer (`whydrive.paths.VQA_DIR`) when it is not given;
-    refused with how to get one when that is not there."""
+def _vqa_dir(model: Path | None, flag: str = "--model", scene: bool = False) -> Path:
+    """`model`, or the committed explainer (`whydrive.paths.VQA_DIR`; the scene explainer
+    `SCENE_VQA_DIR` with `scene`) when it is not given; refused with how to get one when
+    that is not there."""
     from whydrive import paths
 
     if model is not None:
         return model
-    default = paths.VQA_DIR
+    default = paths.SCENE_VQA_DIR if scene else paths.VQA_DIR
     if not (default / "model.pt").is_file():
         _fail(f"{flag} not given and the committed explainer {default} is not there (no "
               f"model.pt): train one with `whydrive vqa train --model strong --data DATASET "
@@ -990,14 +991,28 @@ def vqa_ask(model: Path = typer.Option(None, "--model", show_default="models/vqa
             typer.echo(f'note: {len(single)} of {len(requests)} line(s) of {batch} have no '
                        f'"prev_image": answered from a single frame, so motion is not seen',
                        err=True)
+    import numpy as np
+
     for _, img, q, prev in requests:
-        top = ex.explain(load_rgb(img), q, None if prev is None else load_rgb(prev))
+        frame = load_rgb(img)
+        p, ev = ex.answer([frame], [q], None if prev is None else [load_rgb(prev)])
+        top = [(ex.answers[i], float(p[0][i])) for i in np.argsort(-p[0])[:5]]
+        # A grounding model also says where the object its answer is about is.
+        where = None
+        if ev is not None and ev[0].p_object >= 0.5:
+            where = {"box": [round(v, 1) for v in ev[0].box],
+                     "point": [round(v, 1) for v in ev[0].point],
+                     "p_object": round(ev[0].p_object, 4)}
         if as_json or batch is not None:
-            typer.echo(json.dumps({"top5": [{"answer": a.answer, "p": round(a.p, 6)}
-                                            for a in top]}))
+            typer.echo(json.dumps({"top5": [{"answer": a, "p": round(v, 6)} for a, v in top],
+                                   **({"evidence": where} if ev is not None else {})}))
         else:
-            for a in top:
-                typer.echo(f"{a.p:6.3f}  {a.answer}")
+            for a, v in top:
+                typer.echo(f"{v:6.3f}  {a}")
+            if where is not None:
+                x0, y0, x1, y1 = where["box"]
+                typer.echo(f"about the object at x {x0:.0f}-{x1:.0f}, y {y0:.0f}-{y1:.0f} "
+                           f"(p {where['p_object']:.2f})")
 
 
 # ---- the dashboard and the forensic log ---------------------------------------------------
@@ -1010,7 +1025,8 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
                                         help="agent checkpoint dir, or 'expert'"),
               model: Path = typer.Option(None, "--model", show_default="models/vqa-town01",
                                          help="VQA checkpoint dir (default: the committed "
-                                              "explainer)"),
+                                              "explainer; with --traffic the committed scene "
+                                              "explainer, models/vqa-scene-town01)"),
               town: str = typer.Option("town02", "--town", help=TOWN_HELP),
               host: str = typer.Option("127.0.0.1", "--host"),
               port: int = typer.Option(8000, "--port"),
@@ -1048,7 +1064,7 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
             DriveLog(drive)
         except ValueError as e:
             _fail(f"--drive: {e}")
-    model = _vqa_dir(model)
+    model = _vqa_dir(model, scene=traffic != "none")
     _torch_setup()
     from whydrive.serve.app import serve
 

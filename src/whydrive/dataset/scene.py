@@ -388,10 +388,13 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             raise ValueError(f"only {len(pool)} safe {split} frames in the drives, {n} needed: "
                              f"record more routes or ask for a smaller --size")
         # A share from the frames that ask for a cause (the car stops, slows or starts),
-        # rarer than cruising; the rest uniformly.
+        # rarer than cruising, spread over the causes as evenly as the drives allow (most
+        # waiting is at red lights: drawn uniformly, the cause family's balance would then
+        # keep a few hundred of thousands); the rest uniformly.
         asked = np.flatnonzero(pool["cause_asked"].to_numpy())
         n_asked = min(len(asked), round(n * CAUSE_FRAME_SHARE))
-        first = rng.choice(asked, size=n_asked, replace=False)
+        causes = pool["cause"].to_numpy()[asked]
+        first = asked[balanced_take(list(causes), n_asked, rng)]
         rest = np.setdiff1d(np.arange(len(pool)), first)
         second = rng.choice(rest, size=n - n_asked, replace=False)
         picked.append(pool.iloc[np.sort(np.concatenate([first, second]))].assign(split=split))

@@ -169,13 +169,12 @@ def baseline_model(model_dir: Path, data: Path, mcfg: ModelConfig, tcfg: TrainCo
     """A baseline trained like the model, kept beside it (`MODEL/baselines/WHICH`) and used
     again while its configs and dataset are the same: a scene baseline trains for as long
     as the model."""
-    from whydrive.config import to_dict
-
     where = (model_dir.parent if model_dir.suffix == ".pt" else model_dir) / "baselines" / which
     if (where / "model.pt").exists():
         bm, b = load_checkpoint(where)
-        if b["model_config"] == to_dict(mcfg) and b["train_config"] == to_dict(tcfg) and \
-                b["dataset"] == str(data):
+        # Compared as configs, so that fields added since (their defaults) still match.
+        if from_dict(ModelConfig, b["model_config"]) == mcfg and \
+                from_dict(TrainConfig, b["train_config"]) == tcfg and b["dataset"] == str(data):
             return bm, b
     b = train_vqa(data, where, mcfg, tcfg, progress=progress, save=True)
     return model_from_checkpoint(b), b

@@ -179,6 +179,24 @@ def _drive_worker(cfg: DriveConfig, out: str, episodes: list[int], queue) -> Non
         raise SystemExit(1) from None
 
 
+def episode_camera(cfg: DriveConfig, town, k: int, camera=None):
+    """(camera, appearance) for episode `k`: `camera` itself when its look is the episode's,
+    else a new one (the old one closed). The appearance is baked into the scene's vertex
+    colours: a new look is a new scene (about a second, against minutes of frames)."""
+    from whydrive.sensors.appearance import Appearance
+    from whydrive.sensors.camera import Camera
+
+    seed = cfg.episode_seed(k)
+    look = (Appearance.random(seed) if cfg.appearance == "random"
+            else Appearance.preset(cfg.appearance))
+    if camera is None or camera.appearance != look:
+        if camera is not None:
+            camera.close()
+        camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
+                        seed=seed if cfg.appearance == "random" else 0)
+    return camera, look
+
+
 def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -186,8 +204,6 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
     torch.set_num_threads(1)
     from whydrive.agent.causes import LongitudinalLabeller, probe_for
     from whydrive.env.town_env import TownDriveEnv
-    from whydrive.sensors.appearance import Appearance
-    from whydrive.sensors.camera import Camera
     from whydrive.world.town import Town
 
     town = Town.named(cfg.town)
@@ -203,15 +219,7 @@ def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
     try:
         for k in episodes:
             seed = cfg.episode_seed(k)
-            look = (Appearance.random(seed) if cfg.appearance == "random"
-                    else Appearance.preset(cfg.appearance))
-            # The appearance is baked into the scene's vertex colours: a new look is a new
-            # scene (about a second, against minutes of frames per episode).
-            if camera is None or camera.appearance != look:
-                if camera is not None:
-                    camera.close()
-                camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
-                                seed=seed if cfg.appearance == "random" else 0)
+            camera, look = episode_camera(cfg, town, k, camera)
             obs, info = env.reset(seed=seed)
             reset()
             labeller.reset()

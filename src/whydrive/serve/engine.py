@@ -354,7 +354,6 @@ class LiveDrive(threading.Thread):
     def _run(self) -> None:
         from whydrive.agent.causes import LongitudinalLabeller, probe_for
         from whydrive.config import EnvConfig
-        from whydrive.drivelog.record import frame_causes
         from whydrive.env.town_env import TownDriveEnv
         from whydrive.sensors.camera import Camera
 
@@ -390,8 +389,7 @@ class LiveDrive(threading.Thread):
                         if env.traffic is None:
                             frame = cam.render(info["x"], info["y"], info["yaw"])
                         else:
-                            frame = self._traffic_frame(cam, env, info, obs, lon, probe,
-                                                        frame_causes)
+                            frame = self._traffic_frame(cam, env, info, obs, lon, probe)
                         snap = Snapshot(frame_id, frame, jpeg(frame), info, episode=episode)
                         want = step - self.prev_offset_s / dt
                         prev = min(self._recent, key=lambda r: (abs(r[0] - want), r[0]),
@@ -419,12 +417,12 @@ class LiveDrive(threading.Thread):
             env.close()
 
     @staticmethod
-    def _traffic_frame(cam, env, info: dict, obs, longitudinal: str, probe, frame_causes
-                       ) -> np.ndarray:
+    def _traffic_frame(cam, env, info: dict, obs, longitudinal: str, probe) -> np.ndarray:
         """Render with the traffic; adds to `info` the longitudinal action, its cause (by
         intervention on the driver, as a recorded drive logs it) and the actors in view
         with their boxes (what a scene answer's box is matched against)."""
         from whydrive.dataset.scene import VISIBLE_MIN, VISIBLE_PX_MIN
+        from whydrive.drivelog.record import frame_causes
 
         tr = env.traffic
         cap = cam.capture(info["x"], info["y"], info["yaw"], tr.actors(), tr.lights(),

@@ -82,10 +82,8 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
     """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
     traffic drive and render each wanted frame as recorded and under each intervention."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from whydrive.drivelog.record import DriveConfig, _env_config, _make_policy
+    from whydrive.drivelog.record import DriveConfig, _env_config, _make_policy, episode_camera
     from whydrive.env.town_env import TownDriveEnv
-    from whydrive.sensors.appearance import Appearance
-    from whydrive.sensors.camera import Camera
     from whydrive.world.town import Town
 
     log = DriveLog(drive)
@@ -106,13 +104,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                 raise ValueError(f"{drive}: no episode {k} in the drive log")
             frames = wanted[k]
             seed = cfg.episode_seed(k)
-            look = (Appearance.random(seed) if cfg.appearance == "random"
-                    else Appearance.preset(cfg.appearance))
-            if camera is None or camera.appearance != look:
-                if camera is not None:
-                    camera.close()
-                camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
-                                seed=seed if cfg.appearance == "random" else 0)
+            camera, _ = episode_camera(cfg, town, k, camera)
             table = log.table(k).set_index("frame")
             obs, info = env.reset(seed=seed)
             reset()

@@ -86,9 +86,10 @@ def expected_calibration_error(conf: np.ndarray, correct: np.ndarray, bins: int 
     return float(ece), table
 
 
-def predict(model, ckpt: dict, data: Path, items: list[Item], progress: bool = True
-            ) -> np.ndarray:
-    """Calibrated probabilities for `items` of a dataset, through its feature cache."""
+def batcher_for(model, ckpt: dict, data: Path, items: list[Item], progress: bool = True
+                ) -> tuple[Batcher, list]:
+    """A checkpoint's batcher over a dataset's feature cache, the features of `items` (and
+    their previous frames where the model reads them) computed; and `items` as examples."""
     cfg = model.cfg
     vocab = Vocabulary([])
     vocab.tokens = list(ckpt["vocab"])
@@ -99,8 +100,14 @@ def predict(model, ckpt: dict, data: Path, items: list[Item], progress: bool = T
     exs = examples(items, False)
     need = {e.image for e in exs} | ({e.prev for e in exs} if cfg.reads_prev_frame else set())
     cache.ensure(sorted(need), progress=progress)
-    batcher = Batcher(cfg, cache, vocab, ckpt["answers"],
-                      SentenceEmbeddings() if cfg.kind == "strong" else None)
+    return Batcher(cfg, cache, vocab, ckpt["answers"],
+                   SentenceEmbeddings() if cfg.kind == "strong" else None), exs
+
+
+def predict(model, ckpt: dict, data: Path, items: list[Item], progress: bool = True
+            ) -> np.ndarray:
+    """Calibrated probabilities for `items` of a dataset, through its feature cache."""
+    batcher, exs = batcher_for(model, ckpt, data, items, progress)
     out = []
     with torch.no_grad():
         for i in range(0, len(exs), 256):

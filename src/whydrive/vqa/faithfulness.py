@@ -48,6 +48,17 @@ def _named(ex: Explainer, probs: np.ndarray) -> tuple[list[str | None], np.ndarr
     return names, probs.max(1)
 
 
+def episode_tables(drives: list[str | Path], prev_offset_s: float):
+    """(drive, log, frames back to the previous frame, episode record, its table sorted by
+    frame) for every episode of `drives`."""
+    for d in drives:
+        log = DriveLog(d)
+        back = prev_offset_frames(log.fps, prev_offset_s)
+        for rec in log.episodes:
+            yield d, log, back, rec, log.table(rec["episode"]).sort_values(
+                "frame").reset_index(drop=True)
+
+
 def sample_frames(drives: list[str | Path], every: int, prev_offset_s: float = PREV_OFFSET_S
                   ) -> pd.DataFrame:
     """Every k-th frame of every episode, with its logged maneuver, segment, whether it
@@ -55,27 +66,23 @@ def sample_frames(drives: list[str | Path], every: int, prev_offset_s: float = P
     the distance along the route to the nearest maneuver change (positive when it is still
     ahead; NaN in an episode of one maneuver). `prev` is the frame `prev_offset_s` earlier."""
     rows = []
-    for d in drives:
-        log = DriveLog(d)
-        back = prev_offset_frames(log.fps, prev_offset_s)
-        for rec in log.episodes:
-            t = log.table(rec["episode"]).sort_values("frame").reset_index(drop=True)
-            seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
-            first = seg != seg.shift()
-            last = seg != seg.shift(-1)
-            progress = t["progress_m"].to_numpy()
-            changes = progress[np.nonzero(first.to_numpy()[1:])[0] + 1]
-            for i in range(0, len(t), every):
-                rows.append({"drive": str(d), "episode": rec["episode"],
-                             "frame": int(t["frame"][i]),
-                             "t_s": float(t["t_s"][i]), "maneuver": t["maneuver"][i],
-                             "segment": f"{d}:{rec['episode']}:{int(seg[i])}",
-                             "boundary": bool(first[i] or last[i] or
-                                              (i >= 1 and first[i - 1]) or
-                                              (i + 1 < len(t) and last[i + 1])),
-                             "change_m": float(_nearest(changes - progress[i])),
-                             "image": str(log.root / t["image"][i]),
-                             "prev": str(log.root / t["image"][max(0, i - back)])})
+    for d, log, back, rec, t in episode_tables(drives, prev_offset_s):
+        seg = (t["maneuver"] != t["maneuver"].shift()).cumsum()
+        first = seg != seg.shift()
+        last = seg != seg.shift(-1)
+        progress = t["progress_m"].to_numpy()
+        changes = progress[np.nonzero(first.to_numpy()[1:])[0] + 1]
+        for i in range(0, len(t), every):
+            rows.append({"drive": str(d), "episode": rec["episode"],
+                         "frame": int(t["frame"][i]),
+                         "t_s": float(t["t_s"][i]), "maneuver": t["maneuver"][i],
+                         "segment": f"{d}:{rec['episode']}:{int(seg[i])}",
+                         "boundary": bool(first[i] or last[i] or
+                                          (i >= 1 and first[i - 1]) or
+                                          (i + 1 < len(t) and last[i + 1])),
+                         "change_m": float(_nearest(changes - progress[i])),
+                         "image": str(log.root / t["image"][i]),
+                         "prev": str(log.root / t["image"][max(0, i - back)])})
     if not rows:
         raise ValueError(f"{', '.join(map(str, drives))}: no frames to explain")
     return pd.DataFrame(rows)

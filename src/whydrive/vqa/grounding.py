@@ -60,10 +60,7 @@ class GridGeometry:
         """Grid units -> frame pixels (the inverse of `to_grid`, without its clipping)."""
         sy, sx = self._scale
         top = self.frame_hw[0] * self.crop_top
-        g = np.asarray(g, dtype=np.float64)
-        return np.array([g[..., 0] / sx, g[..., 1] / sy + top, g[..., 2] / sx,
-                         g[..., 3] / sy + top]).T if g.ndim > 1 else \
-            np.array([g[0] / sx, g[1] / sy + top, g[2] / sx, g[3] / sy + top])
+        return np.array([g[0] / sx, g[1] / sy + top, g[2] / sx, g[3] / sy + top])
 
 
 def cell_targets(g: np.ndarray, grid_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -94,11 +91,6 @@ class Evidence:
     point: tuple[float, float]
     box: tuple[float, float, float, float]
     p_object: float
-
-    def as_dict(self) -> dict:
-        return {"point": [round(v, 1) for v in self.point],
-                "box": [round(v, 1) for v in self.box], "p_object": round(self.p_object, 4),
-                "heat": np.round(self.heat, 4).tolist()}
 
 
 def decode(ground: torch.Tensor, box: torch.Tensor, objectness: torch.Tensor,

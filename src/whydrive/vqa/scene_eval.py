@@ -21,18 +21,20 @@ import torch
 
 from whydrive.config import from_dict
 from whydrive.dataset.scene import CAUSE_ANSWER, FAMILIES, REFUSAL
-from whydrive.vqa.data import FeatureCache, Item, Vocabulary, read_split
-from whydrive.vqa.encoders import SentenceEmbeddings, load_rgb
-from whydrive.vqa.evaluate import expected_calibration_error, segment_bootstrap, wilson
+from whydrive.vqa.data import Item, read_split
+from whydrive.vqa.encoders import load_rgb
+from whydrive.vqa.evaluate import (
+    batcher_for,
+    expected_calibration_error,
+    segment_bootstrap,
+    wilson,
+)
 from whydrive.vqa.grounding import Evidence, GridGeometry, decode, iou, pointing_hit
 from whydrive.vqa.models import ModelConfig
-from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
 from whydrive.vqa.refusal import RefusalModel
 from whydrive.vqa.train import (
-    Batcher,
     TrainConfig,
     baseline,
-    examples,
     load_checkpoint,
     model_from_checkpoint,
     train_vqa,
@@ -69,17 +71,7 @@ def predict_scene(model, ckpt: dict, data: Path, items: list[Item], progress: bo
     """Calibrated probabilities (with the far-question refusal where the model has one)
     and, for a grounding model, each item's evidence."""
     cfg = model.cfg
-    vocab = Vocabulary([])
-    vocab.tokens = list(ckpt["vocab"])
-    vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
-    encoder = make_runtime_image_encoder(cfg.image_encoder, tuple(cfg.input_hw),
-                                         cfg.vgg_weights, cfg.crop_top)
-    cache = FeatureCache(data, encoder)
-    exs = examples(items, False)
-    need = {e.image for e in exs} | ({e.prev for e in exs} if cfg.reads_prev_frame else set())
-    cache.ensure(sorted(need), progress=progress)
-    sentences = SentenceEmbeddings() if cfg.kind == "strong" else None
-    batcher = Batcher(cfg, cache, vocab, ckpt["answers"], sentences)
+    batcher, exs = batcher_for(model, ckpt, data, items, progress)
     refusal = RefusalModel.from_dict(ckpt["refusal"]) if ckpt.get("refusal") and \
         cfg.use_question else None
     geo = geometry_of(ckpt) if cfg.use_image else None

@@ -28,12 +28,11 @@ import numpy as np
 import pandas as pd
 
 from whydrive.agent.causes import CAUSE_MARGIN
-from whydrive.dataset.build import prev_offset_frames
 from whydrive.dataset.scene import WHY_VERB, T
-from whydrive.drivelog.reader import DriveLog
 from whydrive.vqa.counterfactual import Intervention, replay_interventions
 from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.explainer import Explainer
+from whydrive.vqa.faithfulness import episode_tables
 from whydrive.vqa.scene_eval import CAUSES, cause_of_answer
 
 ACTION_QUESTION = T["action"][0][0]
@@ -47,27 +46,23 @@ def cause_question(longitudinal: str) -> str:
 def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> pd.DataFrame:
     """Every k-th frame (per episode) of those whose action asks for a reason."""
     rows = []
-    for d in drives:
-        log = DriveLog(d)
-        back = prev_offset_frames(log.fps, prev_offset_s)
-        for rec in log.episodes:
-            t = log.table(rec["episode"]).sort_values("frame").reset_index(drop=True)
-            if "cause_asked" not in t.columns:
-                raise ValueError(f"{d}: recorded without traffic causes; expected a drive "
-                                 f"recorded with `whydrive drive --traffic light|busy`")
-            asked = t.index[t["cause_asked"] & t["longitudinal_action"].isin(list(WHY_VERB))]
-            for i in asked[::every]:
-                r = t.loc[i]
-                rows.append({"drive": str(d), "episode": int(rec["episode"]),
-                             "frame": int(r["frame"]),
-                             "prev_frame": int(t["frame"][max(0, i - back)]),
-                             "image": str(log.root / r["image"]),
-                             "prev": str(log.root / t["image"][max(0, i - back)]),
-                             "longitudinal": r["longitudinal_action"], "cause": r["cause"],
-                             "cause_actor_id": int(r["cause_actor_id"]),
-                             "maneuver": r["maneuver"],
-                             "agent_effect": float(r.get(f"effect_{r['cause']}", 0.0))
-                             if r["cause"] != "none" else 0.0})
+    for d, log, back, rec, t in episode_tables(drives, prev_offset_s):
+        if "cause_asked" not in t.columns:
+            raise ValueError(f"{d}: recorded without traffic causes; expected a drive "
+                             f"recorded with `whydrive drive --traffic light|busy`")
+        asked = t.index[t["cause_asked"] & t["longitudinal_action"].isin(list(WHY_VERB))]
+        for i in asked[::every]:
+            r = t.loc[i]
+            rows.append({"drive": str(d), "episode": int(rec["episode"]),
+                         "frame": int(r["frame"]),
+                         "prev_frame": int(t["frame"][max(0, i - back)]),
+                         "image": str(log.root / r["image"]),
+                         "prev": str(log.root / t["image"][max(0, i - back)]),
+                         "longitudinal": r["longitudinal_action"], "cause": r["cause"],
+                         "cause_actor_id": int(r["cause_actor_id"]),
+                         "maneuver": r["maneuver"],
+                         "agent_effect": float(r.get(f"effect_{r['cause']}", 0.0))
+                         if r["cause"] != "none" else 0.0})
     if not rows:
         raise ValueError(f"{', '.join(map(str, drives))}: no frame asks for a cause")
     return pd.DataFrame(rows)

@@ -39,9 +39,9 @@ def main() -> None:
         "drive-town01": DriveConfig(town="town01", driver="agent", model=AGENT, routes=46,
                                     seed=11),
         "drive-town02": DriveConfig(town="town02", driver="agent", model=AGENT_REL, routes=20,
-                                    seed=2, fps=10, video=False, route_max_m=1200),
+                                    seed=2, fps=10, frames="jpeg", route_max_m=1200),
         "faith-drive-town02": DriveConfig(town="town02", driver="agent", model=AGENT_REL,
-                                          routes=12, seed=21, video=False),
+                                          routes=12, seed=21, frames="jpeg"),
     }
     for name, cfg in drives.items():
         record_drives(cfg, out / name, workers=2, progress=True)

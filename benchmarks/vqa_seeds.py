@@ -98,6 +98,8 @@ def main() -> None:
     ap.add_argument("--commit-to", default=None)
     ap.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
                     help="train the seed-0 model's question-only and image-only baselines")
+    ap.add_argument("--image-encoder", default=None,
+                    help="vqa train's --image-encoder (default: its own default)")
     args = ap.parse_args()
     out = Path(args.out)
     commands: list[str] = []
@@ -120,6 +122,7 @@ def main() -> None:
         seed = 3 * e
         model = out / f"m-seed{seed}"
         train = ["vqa", "train", "--data", str(ds), "--model", "strong", "--seed", str(seed),
+                 *(["--image-encoder", args.image_encoder] if args.image_encoder else []),
                  "--out", str(model)]
         if not (model / "model.pt").exists():
             run(train, commands if e == 0 else [])

@@ -23,7 +23,7 @@ seeds hold every maneuver in both towns: town01's five episodes give both the tr
 episodes and a held-out one with all five categories; town02's one episode has them all
 too, and goes only to the test split."""
 OWN_DRIVE = {"driver": "expert", "width": 320, "height": 240, "fps": 10, "appearance": "noon",
-             "video": False, "route_min_m": 300.0, "route_max_m": 700.0}
+             "route_min_m": 300.0, "route_max_m": 700.0}
 OWN_DATASET_SIZE = "250"
 """50 frames per category: 40 for training (town01), 5 for testing from each town."""
 SMALL_STRONG = {"image_encoder": "efficientnet-lite2", "input_hw": (96, 224), "crop_top": 0.4,
@@ -147,7 +147,7 @@ def scene(tmp_path_factory):
     for town, seed in (("town01", 5), ("town02", 6)):
         out = root / f"drive-{town}"
         record_drives(DriveConfig(town=town, driver="expert", routes=3, seed=seed, fps=5,
-                                  video=False, route_max_m=500.0, traffic="busy"), out,
+                                  route_max_m=500.0, traffic="busy"), out,
                       progress=False)
         drives.append(out)
     ds = root / "ds"

@@ -78,7 +78,7 @@ def _drive(root: Path, episodes: int = 1) -> Path:
 
     w = DriveLogWriter.create(root, {"town": "town02", "seed": 0, "driver": "expert",
                                      "model": None, "fps": 30, "config": {"fps": 30}},
-                              video=False)
+                              frames="jpeg")
     for k in range(episodes):
         w.start_episode(k)
         for i in range(6):
@@ -301,6 +301,15 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
     ("drive-driver-unknown", ["drive", "--driver", "robot", "--out", f"{G}/d"], "--driver"),
     ("drive-appearance", ["drive", "--appearance", "disco", "--out", f"{G}/d"], "--appearance"),
     ("drive-workers-0", ["drive", "--workers", "0", "--out", f"{G}/d"], "--workers"),
+    ("drive-frames-unknown", ["drive", "--frames", "gif", "--out", f"{G}/d"], "--frames"),
+    ("drive-frames-and-no-video", ["drive", "--frames", "both", "--no-video", "--out",
+                                   f"{G}/d"], "--no-video"),
+    ("drive-video-odd-width", ["drive", "--width", "641", "--out", f"{G}/d"], "--width 641"),
+    ("drive-ray-empty", ["drive", "--ray", "", "--out", f"{G}/d"], "--ray"),
+    ("drive-ray-and-workers", ["drive", "--ray", "auto", "--workers", "2", "--out", f"{G}/d"],
+     "--workers"),
+    ("drive-ray-not-an-address", ["drive", "--driver", "expert", "--ray", "nowhere", "--out",
+                                  f"{G}/d"], "--ray nowhere"),
     ("drive-route-max", ["drive", "--route-max-m", "50", "--out", f"{G}/d"], "--route-max-m"),
     ("drive-seed-negative", ["drive", "--seed", "-2", "--out", f"{G}/d"], "--seed"),
     ("drive-town-corrupt", ["drive", "--driver", "expert", "--town", f"{B}/town-corrupt.json",

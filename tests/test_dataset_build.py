@@ -19,7 +19,7 @@ def drives(tmp_path_factory):
     out = {}
     for town, routes in (("town01", 20), ("town02", 12)):
         cfg = DriveConfig(town=town, driver="expert", routes=routes, seed=7, width=64,
-                          height=48, appearance="noon", video=False, route_min_m=300,
+                          height=48, appearance="noon", frames="jpeg", route_min_m=300,
                           route_max_m=700)
         record_drives(cfg, root / town, workers=2, progress=False)
         out[town] = root / town

@@ -13,7 +13,7 @@ from whydrive.drivelog.record import DriveConfig, record_drives
 @pytest.fixture(scope="module")
 def traffic_drive(tmp_path_factory):
     out = tmp_path_factory.mktemp("drive-busy") / "d"
-    cfg = DriveConfig(town="town01", driver="expert", routes=2, seed=3, fps=5, video=False,
+    cfg = DriveConfig(town="town01", driver="expert", routes=2, seed=3, fps=5, frames="jpeg",
                       route_max_m=400.0, traffic="busy")
     res = record_drives(cfg, out, progress=False)
     return cfg, out, res
@@ -69,7 +69,7 @@ def test_resume_and_static_drives_unchanged(traffic_drive, tmp_path):
     again = record_drives(cfg, out, progress=False)
     assert again["recorded_now"] == 0 and again["episodes"] == 2
     static = record_drives(DriveConfig(town="town01", driver="expert", routes=1, seed=3,
-                                       fps=5, video=False, route_max_m=400.0),
+                                       fps=5, frames="jpeg", route_max_m=400.0),
                            tmp_path / "s", progress=False)
     log = DriveLog(tmp_path / "s")
     f = log.frames()

@@ -12,6 +12,7 @@ import pytest
 from PIL import Image
 
 from whydrive.drivelog import DriveLog, DriveLogWriter
+from whydrive.drivelog.frames import FrameReader
 from whydrive.drivelog.record import DriveConfig, record_drives
 
 
@@ -19,8 +20,8 @@ def test_writer_api_round_trip(tmp_path):
     w = DriveLogWriter.create(tmp_path, {"town": "town02", "seed": 1, "driver": "expert",
                                          "fps": 30})
     w.start_episode(0)
-    for k in range(12):
-        frame = np.full((48, 64, 3), 10 * k, dtype=np.uint8)
+    frames = [np.full((48, 64, 3), 10 * k, dtype=np.uint8) for k in range(12)]
+    for k, frame in enumerate(frames):
         w.add_frame(frame, {"t_s": k / 30, "maneuver": "go_straight", "in_lane": True})
     w.save_episode({"outcome": "goal"})
     w.finalize()
@@ -28,11 +29,56 @@ def test_writer_api_round_trip(tmp_path):
     assert [r["episode"] for r in log.episodes] == [0]
     df = log.table(0)
     assert len(df) == 12 and list(df["frame"]) == list(range(12))
-    assert Image.open(tmp_path / df["image"][5]).size == (64, 48)
+    # Video only (the default): no JPEG files, each row names its frame of the video.
+    assert not (tmp_path / "frames").exists() and log.episodes[0]["frames_dir"] is None
+    assert df["image"][5] == "videos/episode_000000.mp4#000005"
     reader = imageio_ffmpeg.read_frames(str(tmp_path / log.episodes[0]["video"]))
     meta = next(reader)
     assert meta["fps"] == 30 and tuple(meta["size"]) == (64, 48)
     assert sum(1 for _ in reader) == 12
+    with FrameReader() as fr:
+        back = [fr.read(log.frame_ref(r)) for r in df["image"]]
+    assert all(b.shape == (48, 64, 3) for b in back)
+    # H.264 at crf 20 keeps flat grey levels within a few levels.
+    assert max(np.abs(b.astype(int) - f).max() for b, f in zip(back, frames)) <= 4
+
+
+def test_jpeg_frames_are_files_and_both_keeps_the_video_too(tmp_path):
+    for store in ("jpeg", "both"):
+        root = tmp_path / store
+        w = DriveLogWriter.create(root, {"town": "town02", "seed": 1, "fps": 10}, frames=store)
+        w.start_episode(0)
+        for k in range(4):
+            w.add_frame(np.full((48, 64, 3), 40 * k, dtype=np.uint8), {"t_s": k / 10})
+        w.save_episode({"outcome": "goal"})
+        log = DriveLog(root)
+        rel = log.table(0)["image"][2]
+        assert rel == "frames/episode_000000/000002.jpg"
+        assert Image.open(root / rel).size == (64, 48)
+        assert (root / "videos" / "episode_000000.mp4").exists() == (store == "both")
+
+
+def test_video_frames_read_in_any_order_are_the_frames_decoded_in_order(tmp_path):
+    """A jump (backwards, or far ahead) restarts the decoder with a seek: the pixels must be
+    those of decoding from the start. Frames vary, so a frame off by one would show."""
+    w = DriveLogWriter.create(tmp_path, {"town": "town02", "seed": 1, "fps": 10})
+    w.start_episode(0)
+    rng = np.random.default_rng(0)
+    for k in range(300):
+        w.add_frame(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), {"t_s": k / 10})
+    w.save_episode({"outcome": "goal"})
+    log = DriveLog(tmp_path)
+    refs = [log.frame_ref(r) for r in log.table(0)["image"]]
+    with FrameReader() as fr:
+        in_order = [np.array(fr.read(r)) for r in refs]
+    order = [299, 3, 250, 251, 100, 97, 0, 180, 140]
+    with FrameReader(keep=4) as fr:
+        for k in order:
+            assert np.array_equal(fr.read(refs[k]), in_order[k]), k
+        assert [np.array_equal(a, in_order[k]) for a, k in
+                zip(fr.read_many([refs[k] for k in order]), order)] == [True] * len(order)
+    with pytest.raises(ValueError, match="ends before frame 400"):
+        FrameReader().read(refs[0].replace("#000000", "#000400"))
 
 
 def test_a_different_drive_is_refused_in_the_same_directory(tmp_path):

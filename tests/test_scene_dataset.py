@@ -122,7 +122,7 @@ def test_same_drives_same_bytes_and_static_drives_refused(scene, tmp_path):
         assert filecmp.cmp(ds / name, again / name, shallow=False), name
     static = tmp_path / "static"
     record_drives(DriveConfig(town="town01", driver="expert", routes=1, seed=2, fps=5,
-                              video=False, route_max_m=300.0), static, progress=False)
+                              frames="jpeg", route_max_m=300.0), static, progress=False)
     with pytest.raises(ValueError, match="recorded without traffic; the scene protocol needs"):
         build_dataset([static], tmp_path / "x", BuildConfig(protocol="scene", size="50"))
     with pytest.raises(ValueError, match="scene protocol has no paper split"):

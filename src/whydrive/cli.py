@@ -513,20 +513,29 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
           seed: int = typer.Option(0, "--seed"),
           out: Path = typer.Option(..., "--out", help="drive log directory"),
           workers: int = typer.Option(1, "--workers", help="parallel drive processes"),
+          ray: str = typer.Option(None, "--ray",
+                                  help="run each episode as a task on Ray: auto (the cluster "
+                                       "on this machine, else a local one) or a cluster's "
+                                       "address; --out must be on a path every node mounts"),
           width: int = typer.Option(640, "--width"),
           height: int = typer.Option(480, "--height"),
           appearance: str = typer.Option("random", "--appearance",
                                          help="random (per episode) or a preset name"),
-          video: bool = typer.Option(True, "--video/--no-video", help="write MP4s"),
+          frames: str = typer.Option(None, "--frames", show_default="video",
+                                     help="how frames are stored: video (one H.264 MP4 per "
+                                          "episode), jpeg (a file per frame) or both"),
+          video: bool = typer.Option(True, "--video/--no-video",
+                                     help="--no-video: the same as --frames jpeg"),
           fps: int = typer.Option(30, "--fps", help="camera frames per second (30, 15, 10)"),
           route_max_m: float = typer.Option(2000.0, "--route-max-m"),
           traffic: str = typer.Option("none", "--traffic",
                                       help="none, light or busy: SUMO's cars, parked cars, "
                                            "pedestrians and lights; frames then also record "
                                            "the actors in view and the causes")) -> None:
-    """Record drives: camera video and frames at 30 frames/s, and every step's truth, the
-    car's longitudinal action and, where it stops, slows or starts, why (by intervention on
-    the driver's own policy). Rerunning the same command resumes an interrupted drive."""
+    """Record drives: the camera's frames (an H.264 video per episode, or JPEG files), every
+    step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
+    intervention on the driver's own policy). Rerunning the same command resumes an
+    interrupted drive; --ray runs the episodes on a Ray cluster."""
     from whydrive.drivelog.record import (
         CAMERA_FPS,
         DEFAULT_AGENT,
@@ -540,12 +549,27 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     _at_least("--routes", routes, 1)
     _seed(seed)
     _at_least("--workers", workers, 1)
+    if ray is not None and not ray.strip():
+        _fail("--ray is empty, expected auto or a Ray cluster's address (host:port)")
+    if ray is not None and workers != 1:
+        _fail(f"--workers is {workers} with --ray; expected one or the other (on Ray the "
+              f"cluster's CPUs run the episodes)")
     _frame_size(width, height)
     if fps not in CAMERA_FPS:
         _fail(f"--fps is {fps}, expected one of {', '.join(map(str, CAMERA_FPS))} (a whole "
               f"number of 30 Hz physics ticks per frame)")
     _choice("--appearance", appearance, ("random", *PRESETS))
     _choice("--traffic", traffic, ("none", "light", "busy"))
+    if frames is None:
+        frames = "video" if video else "jpeg"
+    else:
+        _choice("--frames", frames, ("video", "jpeg", "both"))
+        if not video and frames != "jpeg":
+            _fail(f"--frames {frames} with --no-video; expected one of them (--no-video "
+                  f"means --frames jpeg)")
+    if frames != "jpeg" and (width % 2 or height % 2):
+        _fail(f"--width {width} --height {height}: H.264 video needs an even width and "
+              f"height; expected even sides, or --frames jpeg")
     min_m = DriveConfig.route_min_m
     if route_max_m <= min_m:
         _fail(f"--route-max-m is {route_max_m}, expected more than the shortest route, "
@@ -557,10 +581,10 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         model = DEFAULT_AGENT
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
-                      appearance=appearance, video=video, fps=fps, route_max_m=route_max_m,
+                      appearance=appearance, frames=frames, fps=fps, route_max_m=route_max_m,
                       traffic=traffic)
     try:
-        result = record_drives(cfg, out, workers=workers)
+        result = record_drives(cfg, out, workers=workers, ray=ray)
     except ValueError as e:
         _fail(str(e))
     except DriveFailed as e:  # not a bad input: the inputs were checked, a worker broke

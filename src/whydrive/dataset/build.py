@@ -85,7 +85,7 @@ def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
         if df.empty:
             continue
         df["drive"] = i
-        df["source"] = [str(log.root / p) for p in df["image"]]
+        df["source"] = [log.frame_ref(p) for p in df["image"]]
         parts.append(df)
         sources.append({"path": str(Path(d)), "town": log.town, "seed": log.info["seed"],
                         "driver": log.info["driver"], "episodes": len(log.episodes),

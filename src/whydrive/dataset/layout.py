@@ -143,14 +143,33 @@ def read_split_rows(root: str | Path, split: str) -> list[dict[str, str]]:
     return rows
 
 
-def _place_image(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.exists():
-        return
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copyfile(src, dst)
+DECODED_JPEG_QUALITY = 95
+"""Frames a drive keeps only in its video are decoded and written as JPEG at this quality
+(the drives' own JPEG frames are linked as they are, at the recorder's 90)."""
+
+
+def _place_images(pairs: list[tuple[Path, Path]]) -> None:
+    """Put each source frame at its dataset path: a drive's JPEG is hard-linked (copied
+    across file systems), a frame of a drive's video is decoded and written as JPEG. Videos
+    are read in order, each once."""
+    from PIL import Image
+
+    from whydrive.drivelog.frames import FrameReader, parse_ref, sort_key
+
+    todo = {dst: src for src, dst in pairs if not dst.exists()}
+    with FrameReader() as reader:
+        for dst, src in sorted(todo.items(), key=lambda kv: sort_key(kv[1])):
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if parse_ref(src) is not None:
+                tmp = dst.with_name(dst.name + ".tmp")
+                Image.fromarray(reader.read(src)).save(tmp, format="JPEG",
+                                                       quality=DECODED_JPEG_QUALITY)
+                os.replace(tmp, dst)
+                continue
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
 
 
 def _dump(path: Path, data) -> None:
@@ -178,12 +197,13 @@ def write_dataset(root: Path, samples: list[tuple[Sample, list[QA]]], info: dict
     qid = 0
     image_ids: dict[str, int] = {}
     counts: dict = {}
+    pairs = [(s.source, root / s.image) for s, _ in samples]
+    pairs += [(s.prev_source, root / s.prev_image) for s, _ in samples
+              if s.prev_source is not None and s.prev_image is not None]
+    _place_images(pairs)
     for split in sorted(by_split):
         rows, questions, annotations = [], [], []
         for s, qas in by_split[split]:
-            _place_image(s.source, root / s.image)
-            if s.prev_source is not None and s.prev_image is not None:
-                _place_image(s.prev_source, root / s.prev_image)
             image_id = image_ids.setdefault(s.image, len(image_ids))
             c = counts.setdefault(split, {}).setdefault(s.town, {m.value: 0 for m in MANEUVERS})
             c[s.category] = c.get(s.category, 0) + 1

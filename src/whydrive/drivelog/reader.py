@@ -13,7 +13,7 @@ from typing import Any
 
 import pandas as pd
 
-from whydrive.drivelog.writer import DRIVELOG_FORMAT, DRIVELOG_VERSION, INFO_PATH
+from whydrive.drivelog.writer import DRIVELOG_FORMAT, INFO_PATH, READABLE_VERSIONS
 
 EXPECTED = "expected a drive log directory written by `whydrive drive`"
 
@@ -49,9 +49,9 @@ class DriveLog:
         if info.get("format") != DRIVELOG_FORMAT:
             raise ValueError(f"{path}: field 'format' is {info.get('format')!r}, expected "
                              f"{DRIVELOG_FORMAT!r}")
-        if info.get("version") != DRIVELOG_VERSION:
+        if info.get("version") not in READABLE_VERSIONS:
             raise ValueError(f"{path}: unknown version {info.get('version')!r}, this whydrive "
-                             f"reads version {DRIVELOG_VERSION}")
+                             f"reads versions {', '.join(map(str, READABLE_VERSIONS))}")
         if not isinstance(info.get("town"), str):
             raise ValueError(f"{path}: field 'town' is {info.get('town')!r}, expected a town "
                              f"name")
@@ -126,5 +126,7 @@ class DriveLog:
         df["town"] = self.town
         return df
 
-    def image_path(self, rel: str) -> Path:
-        return self.root / rel
+    def frame_ref(self, rel: str) -> str:
+        """A row's `image` as a reference `whydrive.drivelog.frames.FrameReader` reads: a
+        JPEG's path, or a frame of the episode's video."""
+        return str(self.root / rel)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from whydrive.config import EnvConfig, to_dict
-from whydrive.drivelog.writer import INFO_PATH, DriveLogWriter
+from whydrive.drivelog.writer import FRAME_STORES, INFO_PATH, DriveLogWriter
 
 DEFAULT_AGENT = "models/agent-town01"
 """`whydrive drive`'s default model, recorded as this string; it is loaded from the
@@ -56,7 +56,9 @@ class DriveConfig:
     appearance: str = "random"
     """random (a new look per episode, from its seed) or a preset name."""
     jpeg_quality: int = 90
-    video: bool = True
+    frames: str = "video"
+    """How the camera frames are stored: video (one H.264 MP4 per episode, frames decoded
+    when a dataset is built), jpeg (a JPEG file per frame) or both."""
     route_min_m: float = 200.0
     route_max_m: float = 2000.0
     traffic: str = "none"
@@ -66,6 +68,17 @@ class DriveConfig:
 
     def episode_seed(self, k: int) -> int:
         return self.seed * 1_000_003 + k
+
+
+def drive_config_of(info: dict, where: str) -> DriveConfig:
+    """The DriveConfig a drive log's info records (a version 1 log's `video` flag read as
+    the frames it stored: JPEG always, the video too unless --no-video)."""
+    from whydrive.config import from_dict
+
+    raw = dict(info.get("config") or {})
+    if "video" in raw:
+        raw["frames"] = "both" if raw.pop("video") else "jpeg"
+    return from_dict(DriveConfig, raw, where=where)
 
 
 def agent_path(model: str) -> Path:
@@ -125,6 +138,11 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
         Appearance.preset(cfg.appearance)
     if cfg.driver not in ("agent", "expert"):
         raise ValueError(f"driver is {cfg.driver!r}, expected agent or expert")
+    if cfg.frames not in FRAME_STORES:
+        raise ValueError(f"frames is {cfg.frames!r}, expected video, jpeg or both")
+    if cfg.frames != "jpeg" and (cfg.width % 2 or cfg.height % 2):
+        raise ValueError(f"the frame size is {cfg.width}x{cfg.height}; H.264 video needs an "
+                         f"even width and height (or --frames jpeg)")
     if cfg.traffic not in ("none", "light", "busy"):
         raise ValueError(f"traffic is {cfg.traffic!r}, expected none, light or busy")
     from whydrive.world.town import Town
@@ -197,67 +215,98 @@ def episode_camera(cfg: DriveConfig, town, k: int, camera=None):
     return camera, look
 
 
+class EpisodeRecorder:
+    """One process's means of recording episodes of a drive: its env, driver, camera and
+    log writer, made once and reused for every episode it is given (local workers and Ray
+    tasks alike). Episode k depends only on the config and k, never on what this recorder
+    recorded before, so any split of episodes over processes gives the same drive."""
+
+    def __init__(self, cfg: DriveConfig, out: str | Path) -> None:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        import torch
+
+        torch.set_num_threads(1)
+        from whydrive.agent.causes import LongitudinalLabeller, probe_for
+        from whydrive.env.town_env import TownDriveEnv
+        from whydrive.world.town import Town
+
+        self.cfg, self.out = cfg, Path(out)
+        self.town = Town.named(cfg.town)
+        self.env = TownDriveEnv(self.town, _env_config(cfg))
+        self.policy, self._reset_policy = _make_policy(cfg)(self.env.config)
+        self.probe = probe_for(self.policy)
+        self.labeller = LongitudinalLabeller(self.env.config.dt_s)
+        self.writer = DriveLogWriter(self.out, _info(cfg), jpeg_quality=cfg.jpeg_quality,
+                                     frames=cfg.frames)
+        self.camera = None
+
+    def record(self, k: int, progress=None) -> dict:
+        """Drive and write episode `k`; `progress(frames_done)` is called every simulated
+        second and may return False to stop (the episode is then left unfinished, so a
+        rerun redoes it). Returns the episode's record, or None when stopped."""
+        cfg, env, writer = self.cfg, self.env, self.writer
+        seed = cfg.episode_seed(k)
+        self.camera, look = episode_camera(cfg, self.town, k, self.camera)
+        camera = self.camera
+        obs, info = env.reset(seed=seed)
+        self._reset_policy()
+        self.labeller.reset()
+        writer.start_episode(k)
+        every = max(1, round(30 / cfg.fps))
+        reward, tick = 0.0, 0
+        while True:
+            longitudinal = self.labeller.update(info["speed_mps"])
+            if tick % every == 0:
+                row = {"tick": tick, "reward": reward, **{f: info[f] for f in ROW_FIELDS},
+                       **frame_causes(self.probe, obs, info, longitudinal, env.config)}
+                if env.traffic is None:
+                    writer.add_frame(camera.render(info["x"], info["y"], info["yaw"]), row)
+                else:
+                    tr = env.traffic
+                    cap = camera.capture(info["x"], info["y"], info["yaw"], tr.actors(),
+                                         tr.lights(), tr.crossings)
+                    row.update(traffic_row(info))
+                    writer.add_frame(cap.image, row,
+                                     actor_rows(cap.actors, info, tr.actors().colour))
+            action = self.policy(obs)
+            obs, reward, terminated, truncated, info = env.step(action)
+            tick += 1
+            if terminated or truncated:
+                break
+            if tick % 30 == 0 and progress is not None and progress(tick // every) is False:
+                writer.finalize()
+                return None
+        return writer.save_episode({"outcome": info["outcome"], "seed": seed,
+                                    "route_length_m": info["route_length_m"],
+                                    "driven_m": info["progress_m"], "ticks": tick,
+                                    "episode_reward": env.episode_reward,
+                                    "appearance": to_dict(look)})
+
+    def close(self) -> None:
+        self.writer.finalize()
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+        self.env.close()
+
+
 def _drive(cfg: DriveConfig, out: str, episodes: list[int], queue) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
-    from whydrive.agent.causes import LongitudinalLabeller, probe_for
-    from whydrive.env.town_env import TownDriveEnv
-    from whydrive.world.town import Town
-
-    town = Town.named(cfg.town)
-    env = TownDriveEnv(town, _env_config(cfg))
-    policy, reset = _make_policy(cfg)(env.config)
-    probe = probe_for(policy)
-    labeller = LongitudinalLabeller(env.config.dt_s)
-    writer = DriveLogWriter(Path(out), _info(cfg), jpeg_quality=cfg.jpeg_quality,
-                            video=cfg.video)
-    camera = None
-    every = max(1, round(30 / cfg.fps))
+    rec = EpisodeRecorder(cfg, out)
     parent = os.getppid()
+
+    def progress(k: int, frames: int) -> bool:
+        if os.getppid() != parent:  # the recorder died: stop, leave no orphan
+            return False
+        queue.put((k, frames))
+        return True
+
     try:
         for k in episodes:
-            seed = cfg.episode_seed(k)
-            camera, look = episode_camera(cfg, town, k, camera)
-            obs, info = env.reset(seed=seed)
-            reset()
-            labeller.reset()
-            writer.start_episode(k)
-            reward, tick = 0.0, 0
-            while True:
-                longitudinal = labeller.update(info["speed_mps"])
-                if tick % every == 0:
-                    row = {"tick": tick, "reward": reward, **{f: info[f] for f in ROW_FIELDS},
-                           **frame_causes(probe, obs, info, longitudinal, env.config)}
-                    if env.traffic is None:
-                        writer.add_frame(camera.render(info["x"], info["y"], info["yaw"]), row)
-                    else:
-                        tr = env.traffic
-                        cap = camera.capture(info["x"], info["y"], info["yaw"], tr.actors(),
-                                             tr.lights(), tr.crossings)
-                        row.update(traffic_row(info))
-                        writer.add_frame(cap.image, row,
-                                         actor_rows(cap.actors, info, tr.actors().colour))
-                action = policy(obs)
-                obs, reward, terminated, truncated, info = env.step(action)
-                tick += 1
-                if terminated or truncated:
-                    break
-                if tick % 30 == 0:
-                    if os.getppid() != parent:  # the recorder died: stop, leave no orphan
-                        return
-                    queue.put((k, tick // every))
-            writer.save_episode({"outcome": info["outcome"], "seed": seed,
-                                 "route_length_m": info["route_length_m"],
-                                 "driven_m": info["progress_m"], "ticks": tick,
-                                 "episode_reward": env.episode_reward,
-                                 "appearance": to_dict(look)})
+            if rec.record(k, lambda n, k=k: progress(k, n)) is None:
+                return
             queue.put((k, -1))
     finally:
-        writer.finalize()
-        if camera is not None:
-            camera.close()
+        rec.close()
 
 
 def frame_causes(probe, obs, info: dict, longitudinal: str, env_config: EnvConfig) -> dict:
@@ -316,6 +365,41 @@ def actor_rows(boxes, info: dict, colours) -> list[dict]:
     return rows
 
 
+def _failed(out: Path, writer: DriveLogWriter, cause: str, more: int, what: str
+            ) -> DriveFailed:
+    finished = len(writer.done_episodes()) if out.exists() else 0
+    kept = (f"the {finished} finished episode(s) are kept in {out}, rerun to resume"
+            if finished else "no episode was finished")
+    extra = f" (and {more} more {what}(s))" if more else ""
+    return DriveFailed(f"drive {what} failed: {cause}{extra}; {kept}")
+
+
+def _record_on_ray(cfg: DriveConfig, out: Path, todo: list[int], address: str,
+                   progress: bool, new_top: Path | None, writer: DriveLogWriter) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from whydrive.drivelog.cluster import connect, record_on_ray
+
+    started, causes = False, None
+    try:
+        started = connect(address)
+        with Progress(TextColumn("[bold]drive[/] {task.description}"), BarColumn(),
+                      MofNCompleteColumn(), TextColumn("{task.fields[frames]} frames"),
+                      disable=not progress) as prog:
+            task = prog.add_task(f"{cfg.town} ({cfg.driver}, Ray)", total=len(todo),
+                                 frames=0)
+            causes = record_on_ray(cfg, out, todo, prog, task)
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
+        if (causes is None or causes) and new_top is not None and not writer.done_episodes():
+            shutil.rmtree(new_top, ignore_errors=True)
+    if causes:
+        raise _failed(out, writer, causes[0], len(causes) - 1, "task")
+
+
 def _info(cfg: DriveConfig) -> dict:
     # The route count is left out: episode k depends only on the seed and k, so a drive
     # can be extended with more routes later.
@@ -326,8 +410,12 @@ def _info(cfg: DriveConfig) -> dict:
 
 
 def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,
-                  progress: bool = True, check: bool = True) -> dict:
+                  progress: bool = True, check: bool = True, ray: str | None = None) -> dict:
     """Record `cfg.routes` episodes into `out`, skipping those already finished there.
+
+    `ray`: run each episode as a task on a Ray cluster instead of on `workers` local
+    processes ("auto" or the cluster's address; `whydrive.drivelog.cluster`); `out` must
+    then be a directory every node mounts at the same path.
 
     Bad inputs raise ValueError before anything is written (`check`: the config, loading
     the agent once; `out`: a file, or a directory of something else). A failed worker
@@ -343,7 +431,9 @@ def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,
     writer = DriveLogWriter.create(out, _info(cfg))
     todo = [k for k in range(cfg.routes) if k not in writer.done_episodes()]
     t0 = time.perf_counter()
-    if todo:
+    if todo and ray is not None:
+        _record_on_ray(cfg, out, todo, ray, progress, new_top, writer)
+    elif todo:
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         shares = [todo[w::workers] for w in range(min(workers, len(todo)))]
@@ -390,13 +480,9 @@ def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,
                     p.join()
                 shutil.rmtree(new_top, ignore_errors=True)
         if failed:
-            finished = len(writer.done_episodes()) if out.exists() else 0
-            kept = (f"the {finished} finished episode(s) are kept in {out}, rerun to resume"
-                    if finished else "no episode was finished")
             cause = causes[0] if causes else (
                 f"killed by signal {-failed[0]}" if failed[0] < 0 else f"exit code {failed[0]}")
-            more = f" (and {len(failed) - 1} more worker(s))" if len(failed) > 1 else ""
-            raise DriveFailed(f"drive worker failed: {cause}{more}; {kept}")
+            raise _failed(out, writer, cause, len(failed) - 1, "worker")
     from whydrive.drivelog.reader import DriveLog
 
     log = DriveLog(out)

@@ -1,4 +1,5 @@
-"""Writing drive logs: per episode an MP4, the frames as JPEG, and a Parquet table.
+"""Writing drive logs: per episode a Parquet table and the camera frames, stored once: in
+an H.264 MP4 by default, as JPEG files when asked for, or both.
 
 Layout of a drive log directory (paths are the templates below):
 
@@ -6,8 +7,13 @@ Layout of a drive log directory (paths are the templates below):
     meta/episodes/episode_000007.json   written last, when an episode is complete
     data/episode_000007.parquet         one row per frame: time, pose, action, truth
     data/actors_000007.parquet          in traffic: one row per frame and actor in view
-    videos/episode_000007.mp4           H.264, 30 frames/s
-    frames/episode_000007/000123.jpg
+    videos/episode_000007.mp4           H.264 at the camera's frame rate
+    frames/episode_000007/000123.jpg    only with JPEG frames
+
+A row's `image` names its frame: the JPEG's path, else `videos/episode_000007.mp4#000123`
+(`whydrive.drivelog.frames` reads both). Video alone takes about a seventh of the bytes of
+JPEG frames at quality 90 (`benchmarks/drive_storage.py`), as LeRobot's datasets store their
+camera streams.
 
 An episode exists for readers only once its `meta/episodes/*.json` is in place (written
 to a temporary name, then renamed), so a killed drive leaves every finished episode
@@ -30,7 +36,11 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 DRIVELOG_FORMAT = "whydrive.drivelog"
-DRIVELOG_VERSION = 1
+DRIVELOG_VERSION = 2
+"""2: frames may live only in the episode's video (`image` is then a video reference).
+Version 1 logs (JPEG frames, with or without video) read as before."""
+READABLE_VERSIONS = (1, 2)
+FRAME_STORES = ("video", "jpeg", "both")
 INFO_PATH = "meta/info.json"
 EPISODE_META_PATH = "meta/episodes/episode_{episode:06d}.json"
 EPISODE_DATA_PATH = "data/episode_{episode:06d}.parquet"
@@ -62,16 +72,30 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _as_version_1(info: dict) -> dict:
+    """`info` as a version 1 drive wrote it: no `frames` in the config, only `video`."""
+    config = dict(info.get("config") or {})
+    frames = config.pop("frames", None)
+    if frames == "video":  # video only did not exist in version 1: keep it a mismatch
+        return info
+    if frames is not None:
+        config["video"] = frames == "both"
+    return {**info, "version": 1, "config": config}
+
+
 class DriveLogWriter:
     """Writes one drive log; several writers (one per worker process) may share a directory
     as long as they write different episodes."""
 
     def __init__(self, root: Path, info: dict, jpeg_quality: int = 90,
-                 video: bool = True) -> None:
+                 frames: str = "video") -> None:
+        if frames not in FRAME_STORES:
+            raise ValueError(f"frames is {frames!r}, expected video, jpeg or both")
         self.root = Path(root)
         self.info = info
         self.jpeg_quality = jpeg_quality
-        self.video = video
+        self.video = frames in ("video", "both")
+        self.jpeg = frames in ("jpeg", "both")
         self._episode: int | None = None
         self._rows: list[dict] = []
         self._actor_rows: list[dict] | None = None
@@ -86,6 +110,10 @@ class DriveLogWriter:
         path = root / INFO_PATH
         if path.exists():
             old = json.loads(path.read_text())
+            if old.get("version") == 1:
+                # A version 1 drive resumes under the config that means what it did: JPEG
+                # frames always, and the video unless --no-video.
+                info = _as_version_1(info)
             if old != json.loads(json.dumps(info)):
                 diff = sorted(k for k in set(old) | set(info) if old.get(k) != info.get(k))
                 raise ValueError(f"{path}: this directory holds a different drive (field "
@@ -107,7 +135,8 @@ class DriveLogWriter:
         frames_dir = self.root / EPISODE_FRAMES_DIR.format(episode=episode)
         if frames_dir.exists():
             shutil.rmtree(frames_dir)
-        frames_dir.mkdir(parents=True)
+        if self.jpeg:
+            frames_dir.mkdir(parents=True)
         for tmpl in (EPISODE_DATA_PATH, EPISODE_VIDEO_PATH, EPISODE_ACTORS_PATH):
             (self.root / tmpl.format(episode=episode)).unlink(missing_ok=True)
         if self.video:
@@ -124,17 +153,28 @@ class DriveLogWriter:
         if self._episode is None:
             raise RuntimeError("add_frame before start_episode")
         k = len(self._rows)
-        name = FRAME_NAME.format(frame=k)
-        rel = f"{EPISODE_FRAMES_DIR.format(episode=self._episode)}/{name}"
-        Image.fromarray(frame).save(self.root / rel, quality=self.jpeg_quality)
+        if self.jpeg:
+            name = FRAME_NAME.format(frame=k)
+            rel = f"{EPISODE_FRAMES_DIR.format(episode=self._episode)}/{name}"
+            Image.fromarray(frame).save(self.root / rel, quality=self.jpeg_quality)
+        else:
+            from whydrive.drivelog.frames import video_ref
+
+            rel = video_ref(EPISODE_VIDEO_PATH.format(episode=self._episode), k)
         if self.video:
             if self._video_writer is None:
                 import imageio_ffmpeg
 
                 h, w = frame.shape[:2]
+                if h % 2 or w % 2:
+                    raise ValueError(f"frame is {w}x{h}; H.264 video needs an even width "
+                                     f"and height (or JPEG frames only)")
+                # macro_block_size 2: ffmpeg would otherwise rescale a size that is not a
+                # multiple of its block (1038x780 to 1040x784), and frames read back from
+                # the video must be the frames recorded.
                 self._video_writer = imageio_ffmpeg.write_frames(
                     str(self._video_path), (w, h), fps=self.info.get("fps", 30),
-                    codec="libx264", pix_fmt_in="rgb24", quality=6, macro_block_size=8,
+                    codec="libx264", pix_fmt_in="rgb24", quality=6, macro_block_size=2,
                     ffmpeg_log_level="error", output_params=["-preset", "veryfast"])
                 self._video_writer.send(None)
             self._video_writer.send(np.ascontiguousarray(frame))
@@ -169,7 +209,8 @@ class DriveLogWriter:
         record = {"episode": ep, "frames": len(self._rows),
                   "data": EPISODE_DATA_PATH.format(episode=ep), "actors": actors_rel,
                   "video": EPISODE_VIDEO_PATH.format(episode=ep) if self.video else None,
-                  "frames_dir": EPISODE_FRAMES_DIR.format(episode=ep), **summary}
+                  "frames_dir": EPISODE_FRAMES_DIR.format(episode=ep) if self.jpeg else None,
+                  **summary}
         write_json_atomic(self.root / EPISODE_META_PATH.format(episode=ep), record)
         self._episode = None
         self._rows = []

@@ -17,11 +17,13 @@ import io
 import json
 import logging
 import re
+import threading
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import torch
 from fastapi import FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
@@ -30,6 +32,7 @@ from fastapi.staticfiles import StaticFiles
 from PIL import Image
 from pydantic import BaseModel, Field, field_validator
 
+from whydrive.drivelog.frames import FrameReader, parse_ref
 from whydrive.serve.engine import Answerer, LiveDrive, Snapshot, jpeg
 from whydrive.serve.forensic import DEFAULT_CHECKPOINT_EVERY, ForensicLog
 from whydrive.serve.signing import Signer, default_key_path, load_or_create_key, pub_path
@@ -139,6 +142,8 @@ class Replay:
 
         self.log = DriveLog(drive_dir)
         self._tables: dict[int, Any] = {}
+        self._reader = FrameReader(videos=2)
+        self._lock = threading.Lock()
 
     def table(self, episode: int):
         if episode not in self._tables:
@@ -150,11 +155,14 @@ class Replay:
         if not 0 <= index < len(t):
             raise IndexError(index)
         row = t.iloc[index].to_dict()
-        path = self.log.image_path(row["image"])
-        data = path.read_bytes()
-        import numpy as np
-
-        frame = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        ref = self.log.frame_ref(row["image"])
+        if parse_ref(ref) is None:  # a JPEG frame: served and logged as recorded
+            data = Path(ref).read_bytes()
+            frame = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        else:  # a frame of the episode's video, decoded (forward, as the timeline plays)
+            with self._lock:
+                frame = np.array(self._reader.read(ref))
+            data = jpeg(frame, quality=90)
         return Snapshot(index, frame, data, row, source="replay", episode=episode)
 
 

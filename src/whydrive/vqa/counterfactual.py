@@ -22,9 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from whydrive.config import from_dict
 from whydrive.drivelog.reader import DriveLog
-from whydrive.vqa.encoders import load_rgb
 
 LIGHT_CAUSES = ("red_light",)
 ACTOR_CAUSES = ("lead_car", "pedestrian", "parked_car")
@@ -82,13 +80,18 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
     """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
     traffic drive and render each wanted frame as recorded and under each intervention."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from whydrive.drivelog.record import DriveConfig, _env_config, _make_policy, episode_camera
+    from whydrive.drivelog.frames import FrameReader
+    from whydrive.drivelog.record import (
+        _env_config,
+        _make_policy,
+        drive_config_of,
+        episode_camera,
+    )
     from whydrive.env.town_env import TownDriveEnv
     from whydrive.world.town import Town
 
     log = DriveLog(drive)
-    raw = dict(log.info.get("config") or {})
-    cfg = from_dict(DriveConfig, raw, where=f"{drive}: meta config")
+    cfg = drive_config_of(log.info, where=f"{drive}: meta config")
     if cfg.traffic in (None, "none"):
         raise ValueError(f"{drive}: recorded without traffic; interventions need a drive "
                          f"recorded with `whydrive drive --traffic light|busy`")
@@ -98,6 +101,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
     every = max(1, round(30 / cfg.fps))
     camera = None
     tables = {int(r["episode"]): r for r in log.episodes}
+    reader = FrameReader()
     try:
         for k in sorted(wanted):
             if k not in tables:
@@ -121,7 +125,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                         a, li = _apply(iv, actors, lights)
                         variants[iv] = camera.render(info["x"], info["y"], info["yaw"], a, li,
                                                      tr.crossings)
-                    logged = load_rgb(log.root / table.loc[f, "image"])
+                    logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
                     yield Rendered(k, f, orig, variants, diff)
                     if f >= last:
@@ -131,6 +135,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                 if terminated or truncated:
                     break
     finally:
+        reader.close()
         if camera is not None:
             camera.close()
         env.close()

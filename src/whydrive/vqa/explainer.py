@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import xxhash
 
 from whydrive.dataset.build import PREV_OFFSET_S
 from whydrive.vqa.data import Vocabulary
@@ -23,6 +24,14 @@ from whydrive.vqa.onnx_encoder import (
 )
 from whydrive.vqa.refusal import REFUSAL, RefusalModel
 from whydrive.vqa.train import CHECKPOINT_FILE, load_checkpoint
+
+
+def _frame_key(frame: np.ndarray) -> bytes:
+    """The feature cache's key of a frame: its shape, dtype and pixels. A non-cryptographic
+    128-bit hash: the cache is the process's own (nobody else picks its frames), and
+    blake2b of a 640x480 frame took 1 ms of the 20 ms budget against xxh3's 0.05."""
+    return (repr((frame.shape, frame.dtype.str)).encode()
+            + xxhash.xxh3_128(np.ascontiguousarray(frame).data).digest())
 
 
 @dataclass(frozen=True)
@@ -72,8 +81,7 @@ class Explainer:
         self.feature_cache_size = 16
 
     def _encode(self, frames: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-        keys = [hashlib.blake2b(np.ascontiguousarray(f).data, digest_size=16,
-                                person=repr(f.shape).encode()[:16]).digest() for f in frames]
+        keys = [_frame_key(f) for f in frames]
         # The first index of each distinct frame not yet cached.
         todo = list({k: i for i, k in reversed(list(enumerate(keys)))
                      if k not in self._features}.values())

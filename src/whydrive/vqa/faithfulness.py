@@ -26,7 +26,6 @@ from whydrive.dataset.build import PREV_OFFSET_S, prev_offset_frames
 from whydrive.dataset.protocols import maneuver_of_answer
 from whydrive.drivelog.reader import DriveLog
 from whydrive.sensors.camera import nearest_ground_m
-from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.explainer import Explainer
 from whydrive.world.maneuver import MANEUVERS, Maneuver
 
@@ -81,8 +80,8 @@ def sample_frames(drives: list[str | Path], every: int, prev_offset_s: float = P
                                           (i >= 1 and first[i - 1]) or
                                           (i + 1 < len(t) and last[i + 1])),
                          "change_m": float(_nearest(changes - progress[i])),
-                         "image": str(log.root / t["image"][i]),
-                         "prev": str(log.root / t["image"][max(0, i - back)])})
+                         "image": log.frame_ref(t["image"][i]),
+                         "prev": log.frame_ref(t["image"][max(0, i - back)])})
     if not rows:
         raise ValueError(f"{', '.join(map(str, drives))}: no frames to explain")
     return pd.DataFrame(rows)
@@ -98,47 +97,38 @@ def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int =
     blank, noise and shuffled controls."""
     from tqdm import tqdm
 
+    from whydrive.drivelog.frames import FrameReader
+
     rng = np.random.default_rng(seed)
     shuffled = rng.permutation(len(df))
     out: dict[str, list] = {k: [] for k in ("pred", "conf", "mirror_pred", "blank_pred",
-                                            "blank_conf", "noise_pred", "noise_conf",
-                                            "shuf_pred", "shuf_conf")}
-    # Every frame's features stay cached, so the shuffled control (other frames' images)
-    # and the blank one cost no second pass through the CNN.
-    size_before = ex.feature_cache_size
-    ex.feature_cache_size = 2 * len(df) + 64
+                                            "blank_conf", "noise_pred", "noise_conf")}
     blank = None
-    try:
-        for part_name, parts in (("", ("", "mirror_", "blank_", "noise_")), ("shuffled",
-                                                                              ("shuf_",))):
-            for s in tqdm(range(0, len(df), batch), disable=not progress,
-                          desc=f"faithfulness {part_name or 'frames'} ({ex.config.kind})"):
-                part = df.iloc[s:s + batch]
-                q = [question] * len(part)
-                if "shuf_" in parts:
-                    other = df.iloc[shuffled[s:s + len(part)]]
-                    variants = {"shuf_": ([load_rgb(p) for p in other["image"]],
-                                          [load_rgb(p) for p in other["prev"]])}
-                else:
-                    frames = [load_rgb(p) for p in part["image"]]
-                    prevs = [load_rgb(p) for p in part["prev"]]
-                    if blank is None:
-                        blank = np.full_like(frames[0], 127)
-                    variants = {
-                        "": (frames, prevs),
-                        "mirror_": ([np.ascontiguousarray(f[:, ::-1]) for f in frames],
-                                    [np.ascontiguousarray(f[:, ::-1]) for f in prevs]),
-                        "blank_": ([blank] * len(frames), [blank] * len(frames)),
-                        "noise_": ([rng.integers(0, 256, f.shape, dtype=np.uint8)
-                                    for f in frames], None)}
-                for key, (imgs, pimgs) in variants.items():
-                    names, conf = _named(ex, ex.probabilities(imgs, q, pimgs))
-                    out[key + "pred"] += names
-                    if key + "conf" in out:
-                        out[key + "conf"] += list(conf)
-    finally:
-        ex.feature_cache_size = size_before
-        ex._features.clear()
+    with FrameReader() as reader:
+        for s in tqdm(range(0, len(df), batch), disable=not progress,
+                      desc=f"faithfulness frames ({ex.config.kind})"):
+            part = df.iloc[s:s + batch]
+            q = [question] * len(part)
+            frames = reader.read_many(list(part["image"]))
+            prevs = reader.read_many(list(part["prev"]))
+            if blank is None:
+                blank = np.full_like(frames[0], 127)
+            variants = {
+                "": (frames, prevs),
+                "mirror_": ([np.ascontiguousarray(f[:, ::-1]) for f in frames],
+                            [np.ascontiguousarray(f[:, ::-1]) for f in prevs]),
+                "blank_": ([blank] * len(frames), [blank] * len(frames)),
+                "noise_": ([rng.integers(0, 256, f.shape, dtype=np.uint8)
+                            for f in frames], None)}
+            for key, (imgs, pimgs) in variants.items():
+                names, conf = _named(ex, ex.probabilities(imgs, q, pimgs))
+                out[key + "pred"] += names
+                if key + "conf" in out:
+                    out[key + "conf"] += list(conf)
+    # The shuffled control asks the same question about another frame of the sample (its
+    # image and previous frame): that frame's own answer, so it is read off, not re-asked.
+    out["shuf_pred"] = [out["pred"][j] for j in shuffled]
+    out["shuf_conf"] = [out["conf"][j] for j in shuffled]
     df = df.copy()
     for k, v in out.items():
         df[k] = v

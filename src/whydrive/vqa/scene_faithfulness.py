@@ -30,7 +30,6 @@ import pandas as pd
 from whydrive.agent.causes import CAUSE_MARGIN
 from whydrive.dataset.scene import WHY_VERB, T
 from whydrive.vqa.counterfactual import Intervention, replay_interventions
-from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.explainer import Explainer
 from whydrive.vqa.faithfulness import episode_tables
 from whydrive.vqa.scene_eval import CAUSES, cause_of_answer
@@ -56,8 +55,8 @@ def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> 
             rows.append({"drive": str(d), "episode": int(rec["episode"]),
                          "frame": int(r["frame"]),
                          "prev_frame": int(t["frame"][max(0, i - back)]),
-                         "image": str(log.root / r["image"]),
-                         "prev": str(log.root / t["image"][max(0, i - back)]),
+                         "image": log.frame_ref(r["image"]),
+                         "prev": log.frame_ref(t["image"][max(0, i - back)]),
                          "longitudinal": r["longitudinal_action"], "cause": r["cause"],
                          "cause_actor_id": int(r["cause_actor_id"]),
                          "maneuver": r["maneuver"],
@@ -77,16 +76,19 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
                        batch: int = 16, progress: bool = True) -> tuple[dict, pd.DataFrame]:
     from tqdm import tqdm
 
+    from whydrive.drivelog.frames import FrameReader
+
     ex = Explainer(model_dir)
     df = cause_frames(drives, every, ex.prev_offset_s)
     preds, confs = [], []
-    for s in tqdm(range(0, len(df), batch), disable=not progress, desc="cause answers"):
-        part = df.iloc[s:s + batch]
-        p, c = _ask(ex, [load_rgb(x) for x in part["image"]],
-                    [load_rgb(x) for x in part["prev"]],
-                    [cause_question(v) for v in part["longitudinal"]])
-        preds += p
-        confs += list(c)
+    with FrameReader() as reader:
+        for s in tqdm(range(0, len(df), batch), disable=not progress, desc="cause answers"):
+            part = df.iloc[s:s + batch]
+            p, c = _ask(ex, reader.read_many(list(part["image"])),
+                        reader.read_many(list(part["prev"])),
+                        [cause_question(v) for v in part["longitudinal"]])
+            preds += p
+            confs += list(c)
     df["pred"], df["conf"] = preds, confs
     df["agree"] = df["pred"] == df["cause"]
     # Counterfactuals: replay each episode once, rendering the frame and its previous

@@ -1,0 +1,77 @@
+"""Recording on a real local Ray cluster: a head and a second node, two raylets on this
+machine, each with one CPU (`ray.cluster_utils.Cluster` starts and stops its own)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from whydrive.drivelog import DriveLog
+from whydrive.drivelog.record import DriveConfig, DriveFailed, record_drives
+
+ray = pytest.importorskip("ray")
+
+CFG = dict(town="town02", driver="expert", seed=4, width=96, height=72, fps=10,
+           route_max_m=300.0)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    c.add_node(num_cpus=1)
+    c.wait_for_nodes()
+    yield c
+    c.shutdown()
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def test_a_drive_on_ray_is_the_drive_recorded_locally(cluster, tmp_path):
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    record_drives(DriveConfig(routes=3, **CFG), local, workers=2, progress=False)
+    # Through the command line, as a user runs it: a separate process joins the cluster.
+    res = subprocess.run([str(Path(sys.executable).parent / "whydrive"), "drive",
+                          "--town", "town02", "--driver", "expert", "--routes", "2",
+                          "--seed", "4", "--width", "96", "--height", "72", "--fps", "10",
+                          "--route-max-m", "300", "--out", str(on_ray),
+                          "--ray", cluster.address], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout.strip().splitlines()[-1])["recorded_now"] == 2
+    # Rerun with one route more: only the new episode is recorded (resume).
+    again = record_drives(DriveConfig(routes=3, **CFG), on_ray, progress=False,
+                          ray=cluster.address)
+    assert again["recorded_now"] == 1 and again["episodes"] == 3
+    a, b = _files(local), _files(on_ray)
+    assert sorted(a) == sorted(b)
+    # Tables, actors, frames and videos: byte for byte (same renderer build here).
+    assert [k for k in a if a[k] != b[k]] == []
+    assert len(DriveLog(on_ray).frames()) == sum(r["frames"] for r in DriveLog(local).episodes)
+
+
+def test_a_failing_task_reports_its_one_line_cause_and_keeps_nothing(cluster, tmp_path):
+    out = tmp_path / "new" / "drive"
+    cfg = DriveConfig(routes=2, **{**CFG, "driver": "agent"}, model=str(tmp_path / "nope"))
+    with pytest.raises(DriveFailed) as e:
+        record_drives(cfg, out, progress=False, check=False, ray=cluster.address)
+    msg = str(e.value)
+    assert "\n" not in msg and "drive task failed: episode" in msg
+    assert "no episode was finished" in msg
+    assert not (tmp_path / "new").exists()
+
+
+def test_an_address_where_no_cluster_runs_is_one_clear_line(tmp_path):
+    res = subprocess.run([str(Path(sys.executable).parent / "whydrive"), "drive",
+                          "--driver", "expert", "--routes", "1", "--out", str(tmp_path / "d"),
+                          "--ray", "127.0.0.1:1"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--ray 127.0.0.1:1" in lines[0], res.stderr
+    assert not (tmp_path / "d").exists()

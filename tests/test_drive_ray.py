@@ -28,14 +28,20 @@ def cluster():
     c.shutdown()
 
 
+@pytest.fixture(scope="module")
+def local_drive(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "drive"
+    record_drives(DriveConfig(routes=3, **CFG), out, workers=2, progress=False)
+    return out
+
+
 def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
             if p.is_file()}
 
 
-def test_a_drive_on_ray_is_the_drive_recorded_locally(cluster, tmp_path):
-    local, on_ray = tmp_path / "local", tmp_path / "ray"
-    record_drives(DriveConfig(routes=3, **CFG), local, workers=2, progress=False)
+def test_a_drive_on_ray_is_the_drive_recorded_locally(cluster, local_drive, tmp_path):
+    local, on_ray = local_drive, tmp_path / "ray"
     # Through the command line, as a user runs it: a separate process joins the cluster.
     res = subprocess.run([str(Path(sys.executable).parent / "whydrive"), "drive",
                           "--town", "town02", "--driver", "expert", "--routes", "2",
@@ -75,3 +81,32 @@ def test_an_address_where_no_cluster_runs_is_one_clear_line(tmp_path):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "--ray 127.0.0.1:1" in lines[0], res.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_a_killed_drive_on_ray_keeps_its_finished_episodes_and_resumes(cluster, local_drive,
+                                                                       tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "ray"
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "whydrive"), "drive",
+                             "--town", "town02", "--driver", "expert", "--routes", "3",
+                             "--seed", "4", "--width", "96", "--height", "72", "--fps", "10",
+                             "--route-max-m", "300", "--out", str(out), "--ray",
+                             cluster.address], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    episodes = out / "meta" / "episodes"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not (episodes.is_dir() and any(episodes.iterdir())):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    # Ray ends a dead driver's tasks when it notices the driver is gone.
+    time.sleep(3)
+    done = len(list(episodes.glob("*.json")))
+    assert 1 <= done <= 3
+    res = record_drives(DriveConfig(routes=3, **CFG), out, progress=False,
+                        ray=cluster.address)
+    assert res["recorded_now"] == 3 - done and res["episodes"] == 3
+    a, b = _files(local_drive), _files(out)
+    assert sorted(a) == sorted(b) and [k for k in a if a[k] != b[k]] == []

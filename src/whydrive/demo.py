@@ -101,7 +101,7 @@ def step_drives(console: Console, out: Path, driver: str) -> dict[str, Path]:
     for town, spec in DEMO_DRIVES.items():
         cfg = DriveConfig(town=town, driver=driver,
                           model=str(AGENT_DIR) if driver == "agent" else None,
-                          routes=spec["routes"], seed=spec["seed"], fps=DEMO_FPS, frames="jpeg",
+                          routes=spec["routes"], seed=spec["seed"], fps=DEMO_FPS,
                           route_min_m=DEMO_ROUTE_M[0], route_max_m=DEMO_ROUTE_M[1])
         res = record_drives(cfg, out / f"drive-{town}", workers=2)
         console.print(f"drives in {town}: {res['episodes']} episodes, {res['frames']} frames "

@@ -1,6 +1,6 @@
 """Prints {"frames", "wall_s", "frames_per_s", ...}: labelled 640x480 frames per second
-through the whole chain (drive, render, encode JPEG + MP4, label, write), then a balanced
-neutral-protocol dataset built from them.
+through the whole chain (drive, render, encode the frames in the default store, label,
+write), then a balanced neutral-protocol dataset built from them.
 
     python benchmarks/dataset_scale.py [--frames 50000] [--workers 2] [--out runs/scale]
 """

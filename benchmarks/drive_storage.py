@@ -4,16 +4,17 @@ alone, `--frames video`), and whether the answers' accuracy on datasets built fr
 is the same (issue 20).
 
 The same drives (same seeds and config) are recorded in both stores, so their tables are
-the same rows but for the `image` column (checked). Bytes: at 30 frames/s (the drive
-default, 3 town02 routes) and at 10 frames/s (the dataset drives). Accuracy: a neutral
-dataset is built from each pair of 10 frames/s drives (town01 for training, town02 for
-testing, as the committed explainer's own), and the committed explainer (models/vqa-town01)
-answers each test split; the JPEG one links the drives' JPEGs, the video one decodes its
-frames from the videos.
+the same rows but for the `image` column (checked). The drives are those the committed
+explainer's own data was made from, with other seeds: town01 at 30 frames/s (the drive
+default) and town02 at 10 frames/s, so bytes are given at both rates. Accuracy: a neutral
+dataset is built from each store's pair of drives (town01 for training, town02 and held-out
+town01 episodes for testing), and the committed explainer (models/vqa-town01) answers each
+test split; the JPEG one links the drives' JPEGs, the video one decodes its frames from
+the videos.
 
-    python benchmarks/drive_storage.py [--routes 8] [--size 1000] [--out runs/storage]
+    python benchmarks/drive_storage.py [--size 1000] [--out runs/storage]
 
-Every step is skipped when its result is already in --out (resumable). About 15 minutes
+Every step is skipped when its result is already in --out (resumable). About 30 minutes
 here from nothing.
 """
 
@@ -38,11 +39,17 @@ def run(*args: str, capture: bool = False) -> str:
     return res.stdout if capture else ""
 
 
-def drive(out: Path, store: str, town: str, routes: int, seed: int, fps: int) -> Path:
+DRIVES = {"town01": ["--routes", "40", "--seed", "402", "--fps", "30"],
+          "town02": ["--routes", "20", "--seed", "403", "--fps", "10", "--route-max-m", "1200"]}
+"""As benchmarks/vqa_seeds.py's drives (the agent), other seeds."""
+
+
+def drive(out: Path, store: str, town: str) -> Path:
+    flags = DRIVES[town]
+    routes = int(flags[flags.index("--routes") + 1])
     if not (out / "meta" / "episodes").is_dir() or len(
             list((out / "meta" / "episodes").glob("*.json"))) < routes:
-        run("drive", "--town", town, "--routes", str(routes), "--seed", str(seed), "--fps",
-            str(fps), "--route-max-m", "1200", "--frames", store, "--workers", "2",
+        run("drive", "--town", town, *flags, "--frames", store, "--workers", "2",
             "--out", str(out))
     return out
 
@@ -73,17 +80,15 @@ def same_rows(a: Path, b: Path) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--routes", type=int, default=8)
     ap.add_argument("--size", type=int, default=1000)
     ap.add_argument("--out", default="runs/storage")
     a = ap.parse_args()
     out = Path(a.out)
     result: dict = {"bytes": {}, "same_rows": {}}
-    for fps, town, routes, seed in ((30, "town02", 3, 401), (10, "town01", a.routes, 402),
-                                    (10, "town02", a.routes, 403)):
-        pair = {s: drive(out / f"{town}-{fps}fps-{s}", s, town, routes, seed, fps)
-                for s in ("both", "video")}
+    for town in DRIVES:
+        fps = DRIVES[town][DRIVES[town].index("--fps") + 1]
         key = f"{town}_{fps}fps"
+        pair = {s: drive(out / f"{key}-{s}", s, town) for s in ("both", "video")}
         both, video = sizes(pair["both"]), sizes(pair["video"])
         result["bytes"][key] = {"both (version 1 default)": both, "video (default)": video,
                                 "ratio": round(video["mb_per_1000_frames"]
@@ -93,8 +98,8 @@ def main() -> None:
     for s in ("both", "video"):
         ds = out / f"ds-{s}"
         if not (ds / "card.json").exists():
-            run("dataset", "build", "--drives", str(out / f"town01-10fps-{s}"), "--drives",
-                str(out / f"town02-10fps-{s}"), "--protocol", "neutral", "--size",
+            run("dataset", "build", "--drives", str(out / f"town01_30fps-{s}"), "--drives",
+                str(out / f"town02_10fps-{s}"), "--protocol", "neutral", "--size",
                 str(a.size), "--out", str(ds))
         report = out / f"eval-{s}"
         if not (report / "metrics.json").exists():

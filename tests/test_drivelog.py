@@ -40,7 +40,7 @@ def test_writer_api_round_trip(tmp_path):
         back = [fr.read(log.frame_ref(r)) for r in df["image"]]
     assert all(b.shape == (48, 64, 3) for b in back)
     # H.264 at crf 20 keeps flat grey levels within a few levels.
-    assert max(np.abs(b.astype(int) - f).max() for b, f in zip(back, frames)) <= 4
+    assert max(np.abs(b.astype(int) - f).max() for b, f in zip(back, frames, strict=True)) <= 4
 
 
 def test_jpeg_frames_are_files_and_both_keeps_the_video_too(tmp_path):
@@ -75,8 +75,8 @@ def test_video_frames_read_in_any_order_are_the_frames_decoded_in_order(tmp_path
     with FrameReader(keep=4) as fr:
         for k in order:
             assert np.array_equal(fr.read(refs[k]), in_order[k]), k
-        assert [np.array_equal(a, in_order[k]) for a, k in
-                zip(fr.read_many([refs[k] for k in order]), order)] == [True] * len(order)
+        many = fr.read_many([refs[k] for k in order])
+        assert all(np.array_equal(a, in_order[k]) for a, k in zip(many, order, strict=True))
     with pytest.raises(ValueError, match="ends before frame 400"):
         FrameReader().read(refs[0].replace("#000000", "#000400"))
 

@@ -81,6 +81,7 @@ def test_defaults_are_the_faithful_recipe():
     assert BuildConfig().prev_offset_s == 0.3 and BuildConfig().boundary_extra == 0.4
     strong = config_for("strong")
     assert strong.crop_top == 0.4 and tuple(strong.input_hw) == (192, 448)
+    assert strong.image_encoder == "efficientnet-lite0"
     assert strong.use_prev_frame and strong.mirror_augment
     t = train_config_for("strong")
     assert (t.lr, t.patience, t.members) == (3e-4, 2, 3)

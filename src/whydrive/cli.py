@@ -703,8 +703,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               epochs: int = typer.Option(None, "--epochs", help="most epochs (default: "
                                          "strong on a scene dataset 12, else 60)"),
               image_encoder: str = typer.Option(None, "--image-encoder",
-                                                help="efficientnet-lite2 (default), "
-                                                     "efficientnet-lite0 or vgg19"),
+                                                help="efficientnet-lite0 (strong's default), "
+                                                     "efficientnet-lite2 (paper's) or vgg19"),
               vgg_weights: Path = typer.Option(None, "--vgg-weights",
                                                help="local torchvision vgg19 state dict"),
               image_swap: float = typer.Option(

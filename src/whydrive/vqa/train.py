@@ -99,10 +99,14 @@ class Ensemble(nn.Module):
         return res
 
 
-STRONG_MODEL = {"crop_top": 0.4, "input_hw": (192, 448)}
+STRONG_MODEL = {"image_encoder": "efficientnet-lite0", "crop_top": 0.4, "input_hw": (192, 448)}
 """The strong model's defaults (issue 7's faithful recipe): a level camera's horizon is the
 middle row, so cutting the top 40% before a 192x448 input gives the road six rows of grid
-cells instead of three (answer-action agreement on the agent's town02 drives 0.952 -> 0.968)."""
+cells instead of three (answer-action agreement on the agent's town02 drives 0.952 -> 0.968).
+EfficientNet-Lite0 rather than Lite2 (issue 13): on the same drives, dataset and seeds it
+answered as well (neutral test 0.994 against 0.993; single heads 0.990 +- 0.003 against
+0.990 +- 0.002; `benchmarks/vqa_seeds.py`) in 8.7 ms a frame against 12.3, which brings one
+answer's p95 from 21 to 17 ms (`whydrive bench vqa`)."""
 STRONG_TRAINING = {"lr": 3e-4, "patience": 2, "members": 3}
 """The strong model's training defaults: the recipe's learning rate and patience, and three
 answer heads (issue 7 used five: 0.968 -> 0.9705 for one -> five; three keep the committed

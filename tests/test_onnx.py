@@ -97,6 +97,20 @@ def test_answers_equal_torch_within_1e_4(cache, one_thread, frames, checkpoint):
     assert onnx.encoder.path.name.startswith("efficientnet-lite2-192x448-top0.4-")
 
 
+def test_the_committed_explainer_answers_as_torch_does(cache, one_thread, frames):
+    """The explainer users get (Lite0 since issue 13) through ONNX Runtime, against torch."""
+    from whydrive.paths import VQA_DIR
+    from whydrive.vqa.explainer import Explainer
+
+    onnx, ref = Explainer(VQA_DIR, runtime="onnx"), Explainer(VQA_DIR, runtime="torch")
+    assert onnx.config.image_encoder == "efficientnet-lite0"
+    assert ox.runtime_of(onnx.encoder) == "onnx"
+    q = ["Why is the car doing this?"] * 2
+    p_onnx = onnx.probabilities(frames[:2], q, frames[2:])
+    p_ref = ref.probabilities(frames[:2], q, frames[2:])
+    np.testing.assert_allclose(p_onnx, p_ref, rtol=0, atol=1e-4)
+
+
 def test_the_cached_encoder_is_reused(cache, one_thread):
     first = ox.make_runtime_image_encoder("efficientnet-lite2", HW, crop_top=CROP)
     enc = ox.make_runtime_image_encoder("efficientnet-lite2", HW, crop_top=CROP)

@@ -18,6 +18,7 @@ task again elsewhere (`max_retries`), and a rerun of the same command resumes wh
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 _RECORDERS: dict[tuple[str, str], object] = {}
@@ -41,20 +42,25 @@ def _record_episode(cfg, out: str, k: int) -> tuple[str, int, object]:
         record = rec.record(k)
         return "done", k, int(record["frames"])
     except Exception as e:
+        for rec in _RECORDERS.values():  # a fresh recorder for the next task
+            with contextlib.suppress(Exception):  # already failing: the cause is reported
+                rec.close()
         _RECORDERS.clear()
         return "error", k, _one_line(e)
 
 
 def connect(address: str) -> bool:
     """Join Ray at `address` ("auto": the cluster running on this machine, else a new local
-    one with this machine's CPUs). True when this call started Ray (so it shuts it down)."""
+    one with this machine's CPUs). True when this call joined (the caller then leaves with
+    `ray.shutdown()`, which also stops a local Ray it started); False when this process was
+    connected already."""
     import ray
 
     if ray.is_initialized():
         return False
     kwargs = dict(include_dashboard=False, log_to_driver=False,
                   configure_logging=True, logging_level="ERROR")
-    # Ray's own workers import whydrive as this process does.
+    # A task has one CPU: torch and OpenMP in it get one thread.
     env = {"env_vars": {"OMP_NUM_THREADS": "1"}}
     if address == "auto":
         try:

@@ -6,7 +6,7 @@ feature cache, each the median over --repeats repeats.
     python benchmarks/vqa_latency.py MODEL_DIR --compare     # torch and ONNX Runtime, one run
     python benchmarks/vqa_latency.py --synthetic --compare   # untrained faithful recipe
 
---synthetic times an untrained checkpoint of the faithful recipe (strong, 5 heads, sky cut
+--synthetic times an untrained checkpoint of the faithful recipe (strong, Lite0, 5 heads, sky cut
 0.4, 192x448; --encoder, --members, --input-hw change it), where no trained one is at hand.
 """
 
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--stages", action="store_true", help="add each part's median ms")
     ap.add_argument("--synthetic", action="store_true",
                     help="time an untrained faithful-recipe checkpoint as well")
-    ap.add_argument("--encoder", default="efficientnet-lite2", help="with --synthetic")
+    ap.add_argument("--encoder", default="efficientnet-lite0", help="with --synthetic")
     ap.add_argument("--members", type=int, default=5, help="with --synthetic")
     ap.add_argument("--input-hw", type=int, nargs=2, default=(192, 448), help="with --synthetic")
     a = ap.parse_args(argv)

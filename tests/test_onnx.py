@@ -91,10 +91,10 @@ def test_answers_equal_torch_within_1e_4(cache, one_thread, frames, checkpoint):
     assert grid.shape == grid_t.shape == (4, 1280, 6, 14)
     np.testing.assert_allclose(grid.numpy(), grid_t.numpy(), rtol=0, atol=1e-3)
     assert onnx.encoder.cache_name == ref.encoder.cache_name == \
-        "efficientnet-lite2-192x448-top0.4"
+        "efficientnet-lite0-192x448-top0.4"
     # Its file: in the cache, named by encoder, size, crop and a key.
     assert onnx.encoder.path.parent == cache
-    assert onnx.encoder.path.name.startswith("efficientnet-lite2-192x448-top0.4-")
+    assert onnx.encoder.path.name.startswith("efficientnet-lite0-192x448-top0.4-")
 
 
 def test_the_committed_explainer_answers_as_torch_does(cache, one_thread, frames):

@@ -11,9 +11,9 @@ Layout of a drive log directory (paths are the templates below):
     frames/episode_000007/000123.jpg    only with JPEG frames
 
 A row's `image` names its frame: the JPEG's path, else `videos/episode_000007.mp4#000123`
-(`whydrive.drivelog.frames` reads both). Video alone takes about a seventh of the bytes of
-JPEG frames at quality 90 (`benchmarks/drive_storage.py`), as LeRobot's datasets store their
-camera streams.
+(`whydrive.drivelog.frames` reads both). The video takes a tenth of the bytes of JPEG
+frames at quality 90 at 30 frames/s and a fifth at 10 (`benchmarks/drive_storage.py`), and
+LeRobot's datasets store their camera streams the same way.
 
 An episode exists for readers only once its `meta/episodes/*.json` is in place (written
 to a temporary name, then renamed), so a killed drive leaves every finished episode

@@ -107,6 +107,15 @@ class Vocabulary:
         self.index = {t: i for i, t in enumerate(self.tokens)}
 
     @classmethod
+    def from_tokens(cls, tokens: list[str]) -> Vocabulary:
+        """The vocabulary a checkpoint saved (`tokens` in their order, padding and unknown
+        first), so that every token keeps its index."""
+        v = cls([])
+        v.tokens = list(tokens)
+        v.index = {t: i for i, t in enumerate(v.tokens)}
+        return v
+
+    @classmethod
     def from_questions(cls, questions: list[str]) -> Vocabulary:
         toks: set[str] = set()
         for q in questions:

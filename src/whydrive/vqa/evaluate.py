@@ -91,9 +91,7 @@ def batcher_for(model, ckpt: dict, data: Path, items: list[Item], progress: bool
     """A checkpoint's batcher over a dataset's feature cache, the features of `items` (and
     their previous frames where the model reads them) computed; and `items` as examples."""
     cfg = model.cfg
-    vocab = Vocabulary([])
-    vocab.tokens = list(ckpt["vocab"])
-    vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
+    vocab = Vocabulary.from_tokens(ckpt["vocab"])
     encoder = make_runtime_image_encoder(cfg.image_encoder, tuple(cfg.input_hw),
                                          cfg.vgg_weights, cfg.crop_top)
     cache = FeatureCache(data, encoder)

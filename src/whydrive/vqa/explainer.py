@@ -53,9 +53,7 @@ class Explainer:
         # The previous frame is to be as much earlier as in the training data.
         offset = ckpt.get("prev_offset_s")
         self.prev_offset_s = PREV_OFFSET_S if offset is None else float(offset)
-        self.vocab = Vocabulary([])
-        self.vocab.tokens = list(ckpt["vocab"])
-        self.vocab.index = {t: i for i, t in enumerate(self.vocab.tokens)}
+        self.vocab = Vocabulary.from_tokens(ckpt["vocab"])
         cfg = self.config
         self.encoder = make_runtime_image_encoder(cfg.image_encoder, tuple(cfg.input_hw),
                                                   cfg.vgg_weights, cfg.crop_top, runtime)

@@ -569,9 +569,7 @@ def model_from_checkpoint(ckpt: dict, where: str = "checkpoint") -> nn.Module:
         raise ValueError(f"{where}: model_config.vgg_weights names {mcfg.vgg_weights}, which "
                          f"is not there; the VGG-19 weights must stay where they were at "
                          f"training")
-    vocab = Vocabulary([])
-    vocab.tokens = list(ckpt["vocab"])
-    vocab.index = {t: i for i, t in enumerate(vocab.tokens)}
+    vocab = Vocabulary.from_tokens(ckpt["vocab"])
     try:
         members = [build_model(mcfg, ckpt["image_channels"], tuple(ckpt["grid_hw"]), vocab,
                                len(ckpt["answers"])) for _ in range(int(ckpt.get("members", 1)))]

@@ -104,7 +104,7 @@ def test_a_killed_drive_on_ray_keeps_its_finished_episodes_and_resumes(cluster, 
     # Ray ends a dead driver's tasks when it notices the driver is gone.
     time.sleep(3)
     done = len(list(episodes.glob("*.json")))
-    assert 1 <= done <= 3
+    assert 1 <= done < 3  # killed with work left, so the rerun has something to resume
     res = record_drives(DriveConfig(routes=3, **CFG), out, progress=False,
                         ray=cluster.address)
     assert res["recorded_now"] == 3 - done and res["episodes"] == 3

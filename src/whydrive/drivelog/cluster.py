@@ -27,8 +27,8 @@ TASK_RETRIES = 2
 """Times Ray reruns an episode whose worker process died (not one that raised)."""
 
 
-def _record_episode(cfg, out: str, k: int) -> tuple[str, int, object]:
-    """The Ray task: ("done", k, frames) or ("error", k, one-line cause)."""
+def _record_episode(cfg, out: str, k: int) -> tuple[str, object]:
+    """The Ray task: ("done", frames) or ("error", one-line cause)."""
     from whydrive.drivelog.record import EpisodeRecorder, _one_line
 
     try:
@@ -40,13 +40,13 @@ def _record_episode(cfg, out: str, k: int) -> tuple[str, int, object]:
             _RECORDERS.clear()
             rec = _RECORDERS[key] = EpisodeRecorder(cfg, out)
         record = rec.record(k)
-        return "done", k, int(record["frames"])
+        return "done", int(record["frames"])
     except Exception as e:
         for rec in _RECORDERS.values():  # a fresh recorder for the next task
             with contextlib.suppress(Exception):  # already failing: the cause is reported
                 rec.close()
         _RECORDERS.clear()
-        return "error", k, _one_line(e)
+        return "error", _one_line(e)
 
 
 def connect(address: str) -> bool:
@@ -111,7 +111,7 @@ def record_on_ray(cfg, out: Path, todo: list[int], prog=None, task=None) -> list
             for ref in ready:
                 k = pending.pop(ref)
                 try:
-                    status, _, value = ray.get(ref)
+                    status, value = ray.get(ref)
                 except ray.exceptions.RayError as e:  # the task's process died for good
                     status, value = "error", _ray_cause(e, k)
                 if status == "error":

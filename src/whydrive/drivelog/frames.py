@@ -47,17 +47,11 @@ class _Cursor:
     """One ffmpeg decoder on one video, at frame `next_index`, with the last frames kept."""
 
     def __init__(self, path: Path, start: int, keep: int) -> None:
-        import imageio_ffmpeg
-
         self.path = path
-        params = []
-        self.fps = _video_fps(path)
-        if start > 0:
-            # Half a frame early: the first frame at or after that time is frame `start`.
-            params = ["-ss", f"{(start - 0.5) / self.fps:.6f}"]
-        self._gen = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24",
-                                               input_params=params)
-        meta = next(self._gen)
+        # A seek needs the frame rate (half a frame early: the first frame at or after
+        # that time is frame `start`); reading from the start does not.
+        params = [] if start == 0 else ["-ss", f"{(start - 0.5) / _video_fps(path):.6f}"]
+        self._gen, meta = _open(path, params)
         self.w, self.h = (int(x) for x in meta["size"])
         self.next_index = start
         self.kept: deque[tuple[int, np.ndarray]] = deque(maxlen=keep)
@@ -85,24 +79,31 @@ class _Cursor:
         self._gen.close()
 
 
+def _open(path: Path, params: list[str]):
+    """(frame generator, its metadata) of an ffmpeg decoder on `path`; a missing or
+    unreadable video raises ValueError naming it."""
+    import imageio_ffmpeg
+
+    if not path.is_file():
+        raise ValueError(f"{path}: no such video; the drive log is incomplete")
+    gen = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24", input_params=params)
+    try:
+        return gen, next(gen)
+    except (RuntimeError, OSError, StopIteration) as e:
+        gen.close()
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:120]
+        raise ValueError(f"{path}: not a readable video ({first}); the drive log is "
+                         f"damaged") from None
+
+
 _FPS: dict[Path, float] = {}
 
 
 def _video_fps(path: Path) -> float:
     if path not in _FPS:
-        import imageio_ffmpeg
-
-        if not path.is_file():
-            raise ValueError(f"{path}: no such video; the drive log is incomplete")
-        gen = imageio_ffmpeg.read_frames(str(path))
-        try:
-            _FPS[path] = float(next(gen)["fps"])
-        except (RuntimeError, OSError, StopIteration) as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:120]
-            raise ValueError(f"{path}: not a readable video ({first}); the drive log is "
-                             f"damaged") from None
-        finally:
-            gen.close()
+        gen, meta = _open(path, [])
+        gen.close()
+        _FPS[path] = float(meta["fps"])
     return _FPS[path]
 
 

@@ -274,8 +274,7 @@ class EpisodeRecorder:
             if terminated or truncated:
                 break
             if tick % 30 == 0 and progress is not None and progress(tick // every) is False:
-                writer.finalize()
-                return None
+                return None  # `close()` ends the unfinished episode's video
         return writer.save_episode({"outcome": info["outcome"], "seed": seed,
                                     "route_length_m": info["route_length_m"],
                                     "driven_m": info["progress_m"], "ticks": tick,

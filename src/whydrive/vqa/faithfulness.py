@@ -109,8 +109,9 @@ def explain_frames(ex: Explainer, df: pd.DataFrame, batch: int = 16, seed: int =
                       desc=f"faithfulness frames ({ex.config.kind})"):
             part = df.iloc[s:s + batch]
             q = [question] * len(part)
-            frames = reader.read_many(list(part["image"]))
-            prevs = reader.read_many(list(part["prev"]))
+            # One read for both: in frame order, each video is decoded once.
+            both = reader.read_many([*part["image"], *part["prev"]])
+            frames, prevs = both[:len(part)], both[len(part):]
             if blank is None:
                 blank = np.full_like(frames[0], 127)
             variants = {

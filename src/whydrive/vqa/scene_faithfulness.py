@@ -84,8 +84,8 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
     with FrameReader() as reader:
         for s in tqdm(range(0, len(df), batch), disable=not progress, desc="cause answers"):
             part = df.iloc[s:s + batch]
-            p, c = _ask(ex, reader.read_many(list(part["image"])),
-                        reader.read_many(list(part["prev"])),
+            both = reader.read_many([*part["image"], *part["prev"]])  # each video once
+            p, c = _ask(ex, both[:len(part)], both[len(part):],
                         [cause_question(v) for v in part["longitudinal"]])
             preds += p
             confs += list(c)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from whydrive.world.sumo_net import SumoNet, curb_strip, lane_index
+from whydrive.world.sumo_net import TICKS_PER_SUMO_STEP, SumoNet, curb_strip, lane_index
 from whydrive.world.town import Prop, Town, obb_distance
 from whydrive.world.traffic import (
     CAR,
@@ -182,9 +182,10 @@ def _walk_runs(town, cache, cfg: TrafficConfig, seconds: float = 120.0) -> list[
 
 
 def test_walk_phase_only_when_someone_waits_to_cross(town01, cache):
-    # Nobody walks: every walk phase is cut at once (the push-button is never pressed).
+    # Nobody walks: every walk phase is cut at once (the push-button is never pressed): it
+    # shows for the one SUMO step it began on (two, for a junction that starts in it).
     empty = _walk_runs(town01, cache, TrafficConfig(lights=True))
-    assert empty and max(empty) <= 2, empty
+    assert empty and max(empty) <= 2 * TICKS_PER_SUMO_STEP, empty
     # With pedestrians some walk phases run their full length (at least 6 s).
     busy = _walk_runs(town01, cache, TrafficConfig(lights=True, pedestrians=22))
     assert max(busy) >= 6 * 30 * 0.98, busy
@@ -250,9 +251,9 @@ def test_lane_of_follows_the_cars(generated, cache):
     with Traffic.create(generated, TrafficConfig(cars=12, lights=True), seed=1,
                         cache=cache) as tr:
         seen = set()
-        for k in range(900):
+        for _ in range(900):
             tr.step()
-            if k % 10:
+            if tr.tick % (2 * TICKS_PER_SUMO_STEP):  # lane_of is of SUMO's last step
                 continue
             a = tr.actors()
             for slot in range(12):
@@ -329,9 +330,12 @@ def test_pedestrians_walk_at_their_speed_and_cross_on_walk(town01, cache):
         api = tr._api
         speeds, start = [], tr.actors()
         crossings_entered, prev = 0, {}
+        steps = []
         for k in range(45 * 30):
             tr.step()
             speeds.append(tr.actors().speed)
+            if tr.tick % TICKS_PER_SUMO_STEP == 0:
+                steps.append(k)
             if k % 3:
                 continue
             for pid in tr._ped_ids:
@@ -345,9 +349,10 @@ def test_pedestrians_walk_at_their_speed_and_cross_on_walk(town01, cache):
                     assert all(state[i] == "G" for i in own)
                     crossings_entered += 1
                 prev[pid] = lane
-        v = np.array(speeds)
+        # SUMO's speeds, one per SUMO step (actors() holds them between steps).
+        v = np.array(speeds)[steps]
         assert v.max() <= 1.8 + 1e-9
-        # Moving at 1.0-1.8 m/s, except in the tick where one stops or sets off.
+        # Moving at 1.0-1.8 m/s, except in the step where one stops or sets off.
         slow = np.argwhere((v > 1e-3) & (v < 1.0))
         for t, p in slow:
             assert min(v[max(t - 1, 0), p], v[min(t + 1, len(v) - 1), p]) < 1e-3

@@ -249,7 +249,7 @@ class RouteHazards:
         `Traffic.step`."""
         a = self.read(x, y, yaw)
         hit = None
-        for k in np.flatnonzero((self._dist < self._reach) & a.active).tolist():
+        for k in ((self._dist < self._reach) & a.active).nonzero()[0].tolist():
             if _boxes_overlap(x, y, yaw, EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, a.x.item(k),
                               a.y.item(k), a.yaw.item(k), self._hl[k], self._hw[k]):
                 hit = ACTOR_KINDS[self._kinds[k]]
@@ -303,7 +303,7 @@ class RouteHazards:
                     far / ZEBRA_RANGE_M, 1.0)
                 self.zebra = {"distance_m": near, "far_m": far}
         a = self._actors
-        cand = np.flatnonzero((self._dist < _REACH_M) & a.active)
+        cand = ((self._dist < _REACH_M) & a.active).nonzero()[0]
         if not len(cand):
             return
         # The nearest route point, every metre of the window ahead, for the actors in
@@ -313,7 +313,7 @@ class RouteHazards:
         zc = self._z[cand]
         d = np.abs(zc[:, None] - self._P[i0:i1 + 1:_COARSE])
         jj = d.argmin(axis=1)
-        near = np.flatnonzero(d.min(axis=1) < _NEAR_M)
+        near = (d.min(axis=1) < _NEAR_M).nonzero()[0]
         if not len(near):
             return
         Pl, Tc, S, H, SW = self._Pl, self._Tc, self._S, self._H, self._SW

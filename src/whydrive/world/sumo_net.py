@@ -45,15 +45,20 @@ from whydrive.world.town import Lane, Town
 LaneIndex = tuple[str, str, int]
 """A whydrive lane as highway-env names it: (from point, to point, 0)."""
 
-NET_FORMAT_VERSION = 5
+NET_FORMAT_VERSION = 6
 """Bumped when the export changes, so cached networks of an older export are rebuilt."""
 
-SUMO_DT = round(1000.0 / 30.0) / 1000.0
-"""SUMO's step: its clock counts whole milliseconds, so whydrive's 1/30 s tick is 33 ms."""
-
-TIME_SCALE = SUMO_DT * 30.0
-"""SUMO seconds per whydrive second (0.99). Speeds and durations cross the boundary through
-it, so that SUMO's actors move at their stated speeds in whydrive's 30 Hz time."""
+TICKS_PER_SUMO_STEP = 6
+SUMO_DT = 0.2
+"""SUMO's step (s): six of whydrive's 1/30 s ticks, so 5 Hz. SUMO's step, moving the ego in
+it and reading every actor back were two thirds of a 30 Hz tick's cost in busy traffic;
+once every sixth tick they leave `whydrive bench sim --traffic busy` above 5,000 ticks/s
+(10 Hz did not: about 4,300). SUMO's car-following model is built for steps of up to 1 s
+(its default), so its drivers still react well within a human's reaction time, and 200 ms
+is a whole number of SUMO's milliseconds: SUMO's clock and whydrive's agree exactly.
+Between steps `Traffic.actors()` carries each actor on at its speed and heading: over at
+most 167 ms, a car braking at SUMO's 4.5 m/s^2 is 6 cm off, a pedestrian turning a
+corner some 20 cm."""
 
 CROSSING_WIDTH_M = 4.0
 
@@ -536,7 +541,7 @@ def light_props(town: Town) -> list[LightProp]:
 
 def _export(town: Town, signalised: frozenset[str], out: Path) -> None:
     """Plain-XML nodes, edges and connections (with crossings) of `town` into `out`."""
-    speed = town.speed_limit / TIME_SCALE
+    speed = town.speed_limit
     nodes = ET.Element("nodes")
     for j in town.junctions:
         ET.SubElement(nodes, "node", id=j.id, x=f"{j.center[0]:.4f}", y=f"{j.center[1]:.4f}",

@@ -3,7 +3,8 @@
 `Traffic.create(town, cfg, seed)` starts nothing for `TrafficConfig` preset `none` (the
 default: today's static towns, at no cost). Otherwise it converts the town to SUMO's network
 (`whydrive.world.sumo_net`; SUMO's lane centre lines stay within millimetres of whydrive's)
-and runs Eclipse SUMO headless through libsumo, one SUMO step per 30 Hz physics tick:
+and runs Eclipse SUMO headless through libsumo, one 200 ms SUMO step every sixth 30 Hz
+physics tick (between steps, `actors()` carries each actor on at its speed and heading):
 
 - Traffic lights at every junction with traffic-light props (in the built-in and generated
   towns, every junction: the props are these lights). One approach is green at a time
@@ -31,9 +32,10 @@ and runs Eclipse SUMO headless through libsumo, one SUMO step per 30 Hz physics 
   bodies narrow enough to fit there park), so SUMO's pedestrians and the jaywalkers walk
   past them on the outer 0.8 m.
 
-SUMO's clock counts whole milliseconds, so its step is 33 ms against whydrive's 1/30 s;
-`sumo_net.TIME_SCALE` (0.99) converts speeds and durations both ways so that, in whydrive's
-time, everything moves at the speeds `actors()` reports and lights keep their stated times.
+SUMO steps at 5 Hz (`sumo_net.SUMO_DT`, which says why): the ego is placed in SUMO, SUMO
+steps and every actor is read back on every sixth tick. Between two steps an actor moves on
+at the speed and heading SUMO last gave it; lights switch on SUMO's steps; whydrive's own
+jaywalkers, collisions and stop lines run every tick.
 
 Same town, config and seed give the same traffic bit for bit (SUMO is seeded and single
 threaded; everything whydrive draws comes from seeded numpy generators).
@@ -64,7 +66,7 @@ from whydrive.world.sumo_net import (
     DRIVING_LANE,
     SIDEWALK_LANE,
     SUMO_DT,
-    TIME_SCALE,
+    TICKS_PER_SUMO_STEP,
     Crossing,
     LaneIndex,
     SumoNet,
@@ -77,7 +79,7 @@ from whydrive.world.sumo_net import (
 from whydrive.world.town import Town
 
 DT = 1.0 / 30.0
-"""whydrive's physics tick (s): `Traffic.step` advances SUMO by one step per tick."""
+"""whydrive's physics tick (s): every `TICKS_PER_SUMO_STEP`-th `Traffic.step` steps SUMO."""
 
 ACTOR_KINDS = ("car", "parked_car", "pedestrian")
 CAR, PARKED_CAR, PEDESTRIAN = 0, 1, 2
@@ -99,7 +101,7 @@ PEDESTRIAN_LENGTH_M, PEDESTRIAN_WIDTH_M = 0.3, 0.5
 _PED_LOOK_S = 0.6
 _PED_CLEAR_M = 0.5  # the pedestrian's half width and a margin
 _EGO_MATCH_M = 10.0  # SUMO's lane search around the ego: small, since it is most of the cost
-_TOPUP_TICKS = 30  # routes and walks are extended once a second, long before they run out
+_TOPUP_STEPS = 5  # routes and walks are extended once a second, long before they run out
 _WALK_EDGES = 40
 LIGHT_STATES = ("G", "y", "r")
 """A light shows green, yellow or red."""
@@ -302,6 +304,8 @@ class Traffic:
         self.seed = seed
         self.net: SumoNet | None = None
         self.tick = 0
+        self._sumo_steps = 0
+        self._sumo_tick = 0  # the tick SUMO's state is of
         self._api = None
         # Filled while setting up, then split into constants and per-tick columns.
         self._actors = np.zeros(cfg.n_actors, dtype=ACTOR_DTYPE)
@@ -366,7 +370,8 @@ class Traffic:
             self._freeze_layout()
             # One step, so that every actor is on the road when create returns.
             self._api.simulationStep()
-            self.tick = 1
+            self._sumo_steps = 1
+            self.tick = self._sumo_tick = TICKS_PER_SUMO_STEP
         except BaseException:
             self.close()
             raise
@@ -380,9 +385,6 @@ class Traffic:
                "--collision.action", "none", "--time-to-teleport", "-1",
                "--pedestrian.model", "striping", "--xml-validation", "never",
                "--default.speeddev", "0.1",
-               # Drivers decide every third step (10 Hz), still moving every step: a
-               # quarter off SUMO's step time, and the same traffic to the eye.
-               "--default.action-step-length", f"{3 * SUMO_DT}",
                # Two stripes on the 0.8 m where pedestrians walk, so that they can pass.
                "--pedestrian.striping.stripe-width", "0.4",
                # No random slow-downs: each person walks at the speed drawn for them.
@@ -414,7 +416,7 @@ class Traffic:
             vt.setWidth(f"car{k}", width)
             vt.setImperfection(f"car{k}", 0.0)  # no dawdling: smooth at 30 Hz
             # Speed factors (1 +- 0.1) make some drivers slower, none faster than the limit.
-            vt.setMaxSpeed(f"car{k}", self.town.speed_limit / TIME_SCALE)
+            vt.setMaxSpeed(f"car{k}", self.town.speed_limit)
         vt.copy("DEFAULT_VEHTYPE", "ego")
         vt.setLength("ego", EGO_LENGTH_M)
         vt.setWidth("ego", EGO_WIDTH_M)
@@ -493,10 +495,9 @@ class Traffic:
                 # Same draws as fixed signals (so a seed's other traffic is the same either
                 # way); the greens' drawn lengths become their maxDur.
                 phases = _actuated_phases(phases, cfg, bool(crossing_links))
-                logic = self._logic([(d * TIME_SCALE, s, mn * TIME_SCALE, mx * TIME_SCALE, nx)
-                                     for d, s, mn, mx, nx in phases], actuated=True)
+                logic = self._logic(phases, actuated=True)
             else:
-                logic = self._logic([(d * TIME_SCALE, s) for d, s in phases])
+                logic = self._logic(phases)
             api.trafficlight.setProgramLogic(jid, logic)
             # Start `offset` seconds into the (fixed) cycle; actuated, in that slot's green
             # for the rest of the slot.
@@ -511,7 +512,7 @@ class Traffic:
                 if crossing_links:
                     self._walk_phase[jid] = n_approaches
             api.trafficlight.setPhase(jid, k)
-            api.trafficlight.setPhaseDuration(jid, left * TIME_SCALE)
+            api.trafficlight.setPhaseDuration(jid, left)
         self._lights = tuple(lights)
         self._tls_ids = tuple(dict.fromkeys(j for j, _ in self._light_links))
         self._lights_of = {j: [k for k, (jj, _) in enumerate(self._light_links) if jj == j]
@@ -540,7 +541,7 @@ class Traffic:
             return self._lights
         self._lights_tick = self.tick
         # States only change at a phase switch, and SUMO says when the next one is due.
-        now = self.tick * SUMO_DT + 1e-6
+        now = self._sumo_steps * SUMO_DT + 1e-6
         if now < self._tls_due:
             return self._lights
         tl = self._api.trafficlight
@@ -629,7 +630,6 @@ class Traffic:
         lengths = np.array([net.lane_lengths[f"{e}_{DRIVING_LANE}"] for e in edges])
         placed: list[tuple[str, float]] = []
         self._car_ids: list[str] = []
-        self._route_len: list[int] = []
         a = self._actors
         for slot in range(cfg.cars):
             for _ in range(500):
@@ -651,7 +651,6 @@ class Traffic:
                             departLane=str(DRIVING_LANE), departPos=f"{pos:.3f}",
                             departSpeed="0")
             self._car_ids.append(vid)
-            self._route_len.append(len(route))
             a[slot]["kind"] = CAR
             a[slot]["length"], a[slot]["width"] = CAR_BODIES[body]
             a[slot]["colour"] = int(rng.integers(N_COLOURS))
@@ -659,14 +658,14 @@ class Traffic:
     def _topup(self) -> None:
         """Extend routes and walks that near their end, so that nobody ever arrives."""
         api = self._api
-        for slot, vid in enumerate(self._car_ids):
+        for vid in self._car_ids:
             i = api.vehicle.getRouteIndex(vid)
-            if i >= 0 and self._route_len[slot] - i < 6:
-                ahead = list(api.vehicle.getRoute(vid))[i:]
+            # SUMO's own route, not a count kept here: a caller may have set another.
+            route = api.vehicle.getRoute(vid)
+            if i >= 0 and len(route) - i < 6:
+                ahead = list(route[i:])
                 new = ahead + self._walk(self._rng_cars, ahead[-1], _WALK_EDGES)[1:]
                 api.vehicle.setRoute(vid, new)
-                # SUMO keeps the edges already driven in front of the new ones.
-                self._route_len[slot] = i + len(new)
         for slot, pid in enumerate(self._ped_ids):
             if api.person.getRemainingStages(pid) <= 1:
                 self._append_walk(slot)
@@ -745,7 +744,7 @@ class Traffic:
             pos = float(rng.uniform(1.0, max(length - 1.0, 1.5)))
             pid = f"ped{n}"
             api.person.add(pid, e, pos, typeID="ped")
-            speed = float(rng.uniform(*cfg.pedestrian_speed)) / TIME_SCALE
+            speed = float(rng.uniform(*cfg.pedestrian_speed))
             api.person.setSpeed(pid, speed)
             self._ped_speed.append(speed)
             self._ped_ids.append(pid)
@@ -794,7 +793,7 @@ class Traffic:
         a = self._last if self._actors_tick >= self.tick - 1 else self.actors()
         base, n = self._ped_base, len(self._ped_ids)
         px, py = a.x[base:base + n], a.y[base:base + n]
-        near = np.flatnonzero(np.abs(px - x) + np.abs(py - y) < 8.0).tolist()
+        near = (np.abs(px - x) + np.abs(py - y) < 8.0).nonzero()[0].tolist()
         hold = set()
         c, s = math.cos(yaw), math.sin(yaw)
         hl, hw = EGO_LENGTH_M / 2 + _PED_CLEAR_M, EGO_WIDTH_M / 2 + _PED_CLEAR_M
@@ -885,11 +884,35 @@ class Traffic:
         """Advance one 30 Hz tick, with the ego car (centre, yaw, speed) where whydrive has
         it: SUMO's cars follow it, wait for it and stop behind it. Off the road, SUMO holds
         it off its network, where nobody meets it; with ego_x None, SUMO has no ego. The ego
-        is not among `actors()`."""
+        is not among `actors()`. SUMO itself steps, with the ego where this tick puts it, on
+        every `TICKS_PER_SUMO_STEP`-th tick (see the module)."""
         if self._api is None:
             if self._closed:
                 raise RuntimeError("this Traffic is closed")
             return
+        api = self._api
+        sync = (self.tick + 1) % TICKS_PER_SUMO_STEP == 0
+        if sync:
+            self._place_ego(ego_x, ego_y, ego_yaw, ego_speed)
+            if self._ego and self._ped_ids:
+                self._hold_pedestrians(ego_x, ego_y, ego_yaw)
+        if len(self._jay):
+            self._step_jaywalkers()
+        self.tick += 1
+        if not sync:
+            return
+        api.simulationStep()
+        self._sumo_steps += 1
+        self._sumo_tick = self.tick
+        if self._walk_phase and self._sumo_steps * SUMO_DT + 1e-6 >= self._tls_due:
+            # The push-buttons work whether or not anyone reads the lights.
+            self.lights()
+        if self._sumo_steps % _TOPUP_STEPS == 0:
+            self._topup()
+
+    def _place_ego(self, ego_x: float | None, ego_y: float | None, ego_yaw: float,
+                   ego_speed: float) -> None:
+        """SUMO's copy of the ego to whydrive's pose (added or removed as needed)."""
         api = self._api
         if ego_x is not None:
             c, s = math.cos(ego_yaw), math.sin(ego_yaw)
@@ -914,28 +937,36 @@ class Traffic:
                 api.vehicle.remove(self._ego_id)
                 self._ego = False
             else:
-                api.vehicle.setPreviousSpeed(self._ego_id, ego_speed / TIME_SCALE)
+                api.vehicle.setPreviousSpeed(self._ego_id, ego_speed)
                 self._ego_pose = (ego_x, ego_y)
         elif self._ego:
             api.vehicle.remove(self._ego_id)
             self._ego = False
-        if self._ego and self._ped_ids:
-            self._hold_pedestrians(ego_x, ego_y, ego_yaw)
-        if len(self._jay):
-            self._step_jaywalkers()
-        api.simulationStep()
-        self.tick += 1
-        if self._walk_phase and self.tick * SUMO_DT + 1e-6 >= self._tls_due:
-            # The push-buttons work whether or not anyone reads the lights.
-            self.lights()
-        if self.tick % _TOPUP_TICKS == 0:
-            self._topup()
 
     def actors(self) -> Actors:
         """Every actor now, in a fixed layout: cars, then parked cars, then pedestrians
         (SUMO's, then the jaywalkers). Its arrays are read-only and never change later."""
         if self._actors_tick == self.tick:
             return self._last
+        if self._read_tick != self._sumo_tick:
+            self._read_sumo()
+        out = self._cols_read.copy()
+        if self.tick != self._sumo_tick:
+            # Carried on from SUMO's last step at its speed and heading (the velocity is 0
+            # in every row SUMO does not move).
+            dt = (self.tick - self._sumo_tick) * DT
+            out[:2] += self._velocity * dt
+        if len(self._jay):
+            out[:, self._jay_rows] = np.array(self._jay.positions())
+        out.flags.writeable = False
+        st = self._static
+        self._last = Actors(st["id"], st["kind"], self._active_read, out[0], out[1], out[2],
+                            out[3], st["length"], st["width"], st["colour"])
+        self._actors_tick = self.tick
+        return self._last
+
+    def _read_sumo(self) -> None:
+        """Every SUMO actor's pose and speed after SUMO's last step."""
         vpos, vang, vspd, ppos, pang, pspd = self._getters
         cars, peds = self._car_ids, self._ped_ids
         rows = self._sumo_rows
@@ -947,29 +978,29 @@ class Traffic:
         yaw = np.radians(90.0 - np.fromiter(chain(map(vang, cars), map(pang, peds)),
                                             np.float64, n))
         yaw = np.remainder(yaw + np.pi, 2 * np.pi) - np.pi
+        speed = np.fromiter(chain(map(vspd, cars), map(pspd, peds)), np.float64, n)
         out = self._cols0.copy()
+        c, s = np.cos(yaw), np.sin(yaw)
         # SUMO places a vehicle by its front bumper, whydrive by its centre (a pedestrian's
         # half length is 0 here: SUMO already gives its centre).
-        out[0, rows] = pos[:, 0] - self._half_length * np.cos(yaw)
-        out[1, rows] = pos[:, 1] - self._half_length * np.sin(yaw)
+        out[0, rows] = pos[:, 0] - self._half_length * c
+        out[1, rows] = pos[:, 1] - self._half_length * s
         out[2, rows] = yaw
-        out[3, rows] = np.fromiter(chain(map(vspd, cars), map(pspd, peds)), np.float64,
-                                   n) * TIME_SCALE
-        if len(self._jay):
-            out[:, self._jay_rows] = np.array(self._jay.positions())
+        out[3, rows] = speed
         active = self._active0
         on = pos[:, 0] > -1e6  # SUMO's invalid position: not on the road yet
         if not on.all():
             active = active.copy()
             active[rows] = on
             out[:, rows[~on]] = 0.0
+            speed = out[3, rows]
             active.flags.writeable = False
-        out.flags.writeable = False
-        st = self._static
-        self._last = Actors(st["id"], st["kind"], active, out[0], out[1], out[2], out[3],
-                            st["length"], st["width"], st["colour"])
-        self._actors_tick = self.tick
-        return self._last
+        self._cols_read, self._active_read = out, active
+        velocity = np.zeros((2, out.shape[1]))
+        velocity[0, rows] = speed * c
+        velocity[1, rows] = speed * s
+        self._velocity = velocity
+        self._read_tick = self._sumo_tick
 
     def _freeze_layout(self) -> None:
         """Fix the per-actor constants and the parked cars once set-up is done."""
@@ -987,7 +1018,7 @@ class Traffic:
         self._cols0 = np.array([a["x"], a["y"], a["yaw"], a["speed"]])
         self._active0 = np.ones(cfg.n_actors, dtype=bool)
         self._active0.flags.writeable = False
-        self._actors_tick = -1
+        self._actors_tick = self._read_tick = -1
         if self._api is None:
             self._getters = ()
             cols = self._cols0
@@ -1016,7 +1047,8 @@ class Traffic:
 
     def lane_of(self, actor: int) -> tuple[LaneIndex, float] | None:
         """The whydrive lane a SUMO car is on and where its front bumper is along it (m), or
-        None (not a moving car, or not on the road)."""
+        None (not a moving car, or not on the road), as of SUMO's last step (`actors()`
+        matches it on the ticks SUMO steps, `tick % TICKS_PER_SUMO_STEP == 0`)."""
         if self._api is None or not 0 <= actor < self.cfg.cars:
             return None
         veh = self._api.vehicle

@@ -136,6 +136,7 @@ class TownDriveEnv(gym.Env):
                                          cfg.route_max_m)
         self.route = route
         self._sides = self.props.along(route)
+        self._points: dict[int, dict[str, Any]] = {}
         speed = float(options.get("speed", self.np_random.uniform(*cfg.start_speed_mps)))
         self.car = EgoCar(self.road, [route.x[0], route.y[0]], float(route.heading[0]), speed)
         self.road.vehicles = [self.car]
@@ -358,23 +359,34 @@ class TownDriveEnv(gym.Env):
             self._camera.close()
             self._camera = None
 
+    def _route_point(self, i: int) -> dict[str, Any]:
+        """The part of `info` that depends on the route point alone (kept per episode: the
+        car stays at a point for many ticks)."""
+        got = self._points.get(i)
+        if got is None:
+            route = self.route
+            lane = route.lanes[int(route.lane_index[i])]
+            branch = int(route.branch_code[i])
+            got = self._points[i] = {
+                "maneuver": Maneuver.from_code(int(route.maneuver[i])).value,
+                "lane": lane.id,
+                "element": lane.element,
+                "in_junction": bool(route.in_junction[i]),
+                "curvature": float(route.curvature[i]),
+                "curvature_ahead": route.curvature_ahead(i),
+                "junction_distance_m": float(route.junction_ahead_m[i]),
+                "junction_branch": BRANCHES[branch] if branch >= 0 else "none",
+                "prop_left_m": float(self._sides.left_m[i]),
+                "prop_right_m": float(self._sides.right_m[i]),
+            }
+        return got
+
     def _info(self) -> dict[str, Any]:
         """The ground truth later stages need, for the route point the car is at."""
         route, car, i = self.route, self.car, self.i
-        lane = route.lanes[int(route.lane_index[i])]
-        branch = int(route.branch_code[i])
         x, y = car.position
         info = {
-            "maneuver": Maneuver.from_code(int(route.maneuver[i])).value,
-            "lane": lane.id,
-            "element": lane.element,
-            "in_junction": bool(route.in_junction[i]),
-            "curvature": float(route.curvature[i]),
-            "curvature_ahead": route.curvature_ahead(i),
-            "junction_distance_m": float(route.junction_ahead_m[i]),
-            "junction_branch": BRANCHES[branch] if branch >= 0 else "none",
-            "prop_left_m": float(self._sides.left_m[i]),
-            "prop_right_m": float(self._sides.right_m[i]),
+            **self._route_point(i),
             "speed_mps": float(car.speed),
             "steering": self._steer,
             "throttle": self._throttle,

@@ -316,7 +316,7 @@ class Traffic:
         self._ped_held: set[int] = set()
         self._jay: JaywalkerSet | list = []
         self._lights: tuple[Light, ...] = ()
-        self._lights_tick = -1
+        self._lights_step = -1
         self._light_of_lane: dict[LaneIndex, int] = {}
         self._ego = False
         self._ego_route = False
@@ -537,9 +537,10 @@ class Traffic:
     def lights(self) -> tuple[Light, ...]:
         """Every light of the town with its state now (one of LIGHT_STATES; empty without
         lights)."""
-        if not self._lights or self._lights_tick == self.tick:
+        # Lights switch only as SUMO steps.
+        if not self._lights or self._lights_step == self._sumo_steps:
             return self._lights
-        self._lights_tick = self.tick
+        self._lights_step = self._sumo_steps
         # States only change at a phase switch, and SUMO says when the next one is due.
         now = self._sumo_steps * SUMO_DT + 1e-6
         if now < self._tls_due:

@@ -246,11 +246,13 @@ class ExpertDriver:
             v_lead = max(v + hz[2] * SPEED_SCALE_MPS, 0.0)
             if v_lead < 0.5:
                 stops.append(gap)
-            if (v_lead < 1.0 and hz[3] > 0.5 and hz[4] * LIGHT_RANGE_M >= cfg.stop_gap_m
-                    and gap < hz[4] * LIGHT_RANGE_M + cfg.box_m):
+            line = hz[4] * LIGHT_RANGE_M
+            if (v_lead < 1.0 and hz[3] > 0.5 and line >= cfg.stop_gap_m
+                    and line <= hz[1] * LEAD_RANGE_M < line + cfg.box_m):
                 # A queue beyond the stop line: wait at the line rather than stand in the
                 # junction, where crossing traffic and people walk when the light turns.
-                stops.append(hz[4] * LIGHT_RANGE_M - cfg.stop_gap_m)
+                # (Only beyond it: a car creeping up to the line ahead is followed.)
+                stops.append(line - cfg.stop_gap_m)
             else:
                 # Krauss: the speed from which the ego still stops behind the lead car
                 # should it brake as hard as the ego does.

@@ -799,7 +799,9 @@ class Traffic:
         c, s = math.cos(yaw), math.sin(yaw)
         hl, hw = EGO_LENGTH_M / 2 + _PED_CLEAR_M, EGO_WIDTH_M / 2 + _PED_CLEAR_M
         for k in near:
-            v, h = a.speed.item(base + k), a.yaw.item(base + k)
+            # At the speed they walk, not the speed they have: one held here stands still,
+            # and let go would walk a SUMO step (0.3 m) into the car before the next look.
+            v, h = self._ped_speed[k], a.yaw.item(base + k)
             fx = px.item(k) + v * _PED_LOOK_S * math.cos(h) - x
             fy = py.item(k) + v * _PED_LOOK_S * math.sin(h) - y
             along, across = fx * c + fy * s, -fx * s + fy * c

@@ -1,0 +1,3 @@
+from whydrive.cli import app
+
+app()

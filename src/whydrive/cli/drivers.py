@@ -1,0 +1,147 @@
+"""`whydrive driver eval` and `whydrive agent train`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from whydrive.cli.app import TOWN_HELP, agent_app, driver_app
+from whydrive.cli.checks import (
+    _agent,
+    _at_least,
+    _choice,
+    _default_agent,
+    _fail,
+    _out_dir,
+    _removed_on_failure,
+    _seed,
+    _town,
+)
+
+
+@driver_app.command("eval")
+def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or agent"),
+                model: Path = typer.Option(None, "--model", show_default="models/agent-town01",
+                                           help="agent checkpoint directory"),
+                town: str = typer.Option("town01", "--town", help=TOWN_HELP),
+                routes: int = typer.Option(100, "--routes"),
+                seed: int = typer.Option(0, "--seed"),
+                traffic: str = typer.Option("none", "--traffic",
+                                            help="none, light or busy: SUMO's cars, parked "
+                                                 "cars, pedestrians and lights"),
+                as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
+    """Drive N random routes and report success, departures, collisions and mean speed;
+    in traffic also collisions by class, red-light violations, time over the speed limit,
+    time stopped and the largest lateral acceleration."""
+    _choice("--driver", driver, ("expert", "agent"))
+    _at_least("--routes", routes, 1)
+    _seed(seed)
+    _choice("--traffic", traffic, ("none", "light", "busy"))
+    the_town = _town(town)
+    from whydrive.agent.evaluate import evaluate_driver
+    from whydrive.config import EnvConfig
+
+    if driver == "expert":
+        from whydrive.agent.expert import expert_policy as make_policy
+    else:
+        # An agent trained without traffic reads the paper's state alone (AgentDriver).
+        make_policy = _agent(model or _default_agent())
+    from rich.progress import Progress
+
+    with Progress(transient=True, disable=as_json) as prog:
+        task = prog.add_task(f"{driver} on {town}", total=routes)
+        try:
+            result = evaluate_driver(the_town, make_policy, routes, seed,
+                                     EnvConfig(traffic=traffic),
+                                     progress=lambda k, res: prog.advance(task))
+        except ValueError as e:  # e.g. an agent trained for another env
+            _fail(str(e))
+    result["driver"] = driver
+    typer.echo(json.dumps(result))
+
+
+# ---- agent --------------------------------------------------------------------------------
+
+
+@agent_app.command("train")
+def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
+                episodes: int = typer.Option(500, "--episodes"),
+                seed: int = typer.Option(0, "--seed"),
+                out: Path = typer.Option(Path("runs/agent"), "--out"),
+                resume: bool = typer.Option(False, "--resume",
+                                            help="continue from the checkpoint in --out"),
+                traffic: str = typer.Option("none", "--traffic",
+                                            help="none, light or busy: train in traffic "
+                                                 "(the observation adds the hazards)"),
+                init: Path = typer.Option(None, "--init",
+                                          help="agent directory to start from (its weights "
+                                               "for the paper's state)"),
+                learning_starts: int = typer.Option(None, "--learning-starts",
+                                                    help="random warm-up steps (default "
+                                                         "1000; 0 with --init or demos)"),
+                demo_steps: int = typer.Option(0, "--demo-steps",
+                                               help="expert steps put in the replay buffer "
+                                                    "first (DDPG from demonstrations)"),
+                bc_steps: int = typer.Option(0, "--bc-steps",
+                                             help="actor steps fitting the demonstrations"),
+                critic_warmup_steps: int = typer.Option(0, "--critic-warmup-steps",
+                                                        help="critic-only steps on the "
+                                                             "demonstrations"),
+                noise_sigma: float = typer.Option(0.2, "--noise-sigma",
+                                                  help="exploration noise std"),
+                bc_alpha: float = typer.Option(0.0, "--bc-alpha",
+                                               help="with demos: TD3+BC's actor loss "
+                                                    "(2.5), 0 for DDPG's")) -> None:
+    """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
+    from whydrive.agent.train import (
+        AGENT_JSON,
+        TRAIN_STATE,
+        AgentConfig,
+        TrainingInterrupted,
+        train_agent,
+    )
+
+    if town == "town02":
+        _fail("--town town02 is the test town; nothing trains on it")
+    _at_least("--episodes", episodes, 1)
+    _seed(seed)
+    _town(town)
+    _out_dir("--out", out)
+    if resume and not (out / TRAIN_STATE).is_file():
+        _fail(f"--out {out}: no checkpoint ({TRAIN_STATE}) to resume from; leave out --resume "
+              f"to start a new run")
+    if not resume and (out / AGENT_JSON).exists():
+        _fail(f"--out {out}: already holds a training run; add --resume to continue it or "
+              f"choose another directory")
+    if not resume and out.is_dir() and any(out.iterdir()):
+        _fail(f"--out {out}: holds files but no training run; expected a new or empty "
+              f"directory")
+    _choice("--traffic", traffic, ("none", "light", "busy"))
+    if init is not None:
+        _agent(init)  # refuses anything that is not an agent directory, in one line
+    starts = learning_starts if learning_starts is not None else (
+        0 if init or demo_steps else 1000)
+    _at_least("--learning-starts", starts, 0)
+    for flag, v in (("--demo-steps", demo_steps), ("--bc-steps", bc_steps),
+                    ("--critic-warmup-steps", critic_warmup_steps)):
+        _at_least(flag, v, 0)
+    try:
+        config = AgentConfig(town=town, episodes=episodes, seed=seed, traffic=traffic,
+                             init_from=str(init) if init else None, learning_starts=starts,
+                             demo_steps=demo_steps, bc_steps=bc_steps,
+                             critic_warmup_steps=critic_warmup_steps,
+                             noise_sigma=noise_sigma, bc_alpha=bc_alpha)
+    except ValueError as e:
+        _fail(str(e))
+    # A run that wrote a checkpoint is kept, failed or not: it can be resumed.
+    with _removed_on_failure(out, keep=lambda: (out / TRAIN_STATE).exists()):
+        try:
+            path = train_agent(config, out, resume=resume)
+        except TrainingInterrupted as e:
+            typer.echo(str(e), err=True)
+            raise typer.Exit(130) from None
+        except (ValueError, FileExistsError, FileNotFoundError) as e:
+            _fail(str(e))
+    typer.echo(f"checkpoint in {path}")

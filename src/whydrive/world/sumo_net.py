@@ -32,6 +32,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import weakref
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cached_property
@@ -218,6 +219,11 @@ def lane_index(lane: Lane) -> LaneIndex:
     return (lane.start, lane.end, 0)
 
 
+_NETS: weakref.WeakKeyDictionary[Town, dict[tuple[frozenset[str], Path], SumoNet]] = (
+    weakref.WeakKeyDictionary())
+"""The nets read in this process, by town (towns do not change once built)."""
+
+
 class SumoNet:
     """A town's SUMO network (built or found in the cache) and the lane maps.
 
@@ -252,9 +258,15 @@ class SumoNet:
         if unknown:
             raise ValueError(f"signalised junctions {sorted(unknown)} are not junctions of town "
                              f"{town.name!r}: expected ids among {sorted(town.junction_by_id)}")
+        root = cache if cache is not None else cache_dir()
+        # Every traffic reset builds its town's net: read once per process, not once per
+        # reset (hashing the town and parsing its XML were a tenth of a busy episode).
+        mine = _NETS.setdefault(town, {})
+        net = mine.get((signalised, root))
+        if net is not None and net.path.exists():
+            return net
         key = town_key(town) + "-" + hashlib.sha256(
             ",".join(sorted(signalised)).encode()).hexdigest()[:8]
-        root = cache if cache is not None else cache_dir()
         target = root / key
         if not (target / "town.net.xml").exists():
             root.mkdir(parents=True, exist_ok=True)
@@ -270,7 +282,8 @@ class SumoNet:
                         raise
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
-        return cls(town, signalised, target)
+        net = mine[(signalised, root)] = cls(town, signalised, target)
+        return net
 
     # ---- reading --------------------------------------------------------------------------
 

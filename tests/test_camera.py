@@ -203,3 +203,43 @@ def test_nearest_visible_ground():
     assert nearest_ground_m() == pytest.approx(2.0)
     assert nearest_ground_m(pitch_deg=-10.0) < 2.0
     assert nearest_ground_m(pitch_deg=40.0) == math.inf
+
+
+def _yellow(img: np.ndarray) -> np.ndarray:
+    """Pixels of a yellow road line: red and green well above blue."""
+    f = img.astype(int)
+    return (f[..., 0] > 120) & (f[..., 1] > 90) & (f[..., 0] - f[..., 2] > 70)
+
+
+def test_carla_like_look_what_a_viewer_sees(town01: Town) -> None:
+    # CARLA's towns (the paper's frames): light concrete, a yellow dashed centre line, no
+    # edge lines, a camera lower and pitched down to the road.
+    carla = Appearance.preset("carla-like")
+    noon = Appearance.preset("noon")
+    p = pose(*first_pose(town01, into_maneuver(Maneuver.GO_STRAIGHT, 30.0)))
+    frames = {}
+    for name, app in {"carla": carla, "noon": noon,
+                      "edges": dataclasses.replace(carla, edge_lines=True),
+                      "level": dataclasses.replace(carla, camera_pitch_deg=0.0)}.items():
+        with Camera(town01, W, H, appearance=app) as c:
+            frames[name] = c.render(*p)
+            if name == "carla":
+                assert c.pitch == pytest.approx(math.radians(-12.0))
+                assert c.mount_height_m == 1.3
+    low = slice(H // 2, H)
+    # The centre line is yellow, and only in this look.
+    assert _yellow(frames["carla"][low]).sum() > 200
+    assert _yellow(frames["noon"][low]).sum() == 0
+    # The asphalt under the car is much lighter than noon's.
+    patch = (slice(H - 30, H), slice(W // 2 - 20, W // 2 + 20))
+    assert frames["carla"][patch].mean() > 1.4 * frames["noon"][patch].mean()
+    # Edge lines: turned on, bright lines appear near both curbs and nothing else changes
+    # much; off (the look), none.
+    diff = frames["edges"].astype(int).sum(axis=2) - frames["carla"].astype(int).sum(axis=2)
+    brighter = diff > 60
+    assert brighter[:, : W // 2].sum() > 300 and brighter[:, W // 2:].sum() > 300
+    assert (diff < -60).sum() < 0.1 * brighter.sum()
+    # Pitched 12 degrees down, the far end of the centre line (near the horizon) sits
+    # f tan(12 deg) = 68 px higher in the frame than with a level camera.
+    top = {k: int(np.flatnonzero(_yellow(frames[k]).any(axis=1))[0]) for k in ("carla", "level")}
+    assert 45 < top["level"] - top["carla"] < 90, top

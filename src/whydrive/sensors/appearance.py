@@ -54,6 +54,10 @@ class Appearance:
     # -- surfaces
     road_color: RGB = (0.30, 0.30, 0.31)
     marking_color: RGB = (0.82, 0.82, 0.78)
+    centre_line_color: RGB | None = None
+    """The road's centre line (dashed, solid near junctions); None: `marking_color`."""
+    edge_lines: bool = True
+    """Solid lines along both curbs (CARLA's towns have none)."""
     sidewalk_color: RGB = (0.56, 0.55, 0.52)
     curb_color: RGB = (0.66, 0.65, 0.62)
     grass_color: RGB = (0.26, 0.40, 0.15)
@@ -75,6 +79,11 @@ class Appearance:
     """Density of extra scenery (trees and bushes in the blocks and a tree line around the
     town). The town's own props are always drawn: the env collides the car against them."""
     mirror_x: bool = False
+    # -- the camera's mount, where a look fixes it (None: the Camera's own arguments)
+    camera_height_m: float | None = None
+    camera_pitch_deg: float | None = None
+    """Up positive: a camera pitched down to the road reads as negative."""
+    camera_fov_deg: float | None = None
 
     def __post_init__(self) -> None:
         if not -10.0 <= self.sun_elevation_deg <= 90.0:
@@ -87,6 +96,17 @@ class Appearance:
             raise ValueError(f"appearance {self.name!r}: cloud_cover must be within [0, 1]")
         if not self.building_colors or not self.roof_colors:
             raise ValueError(f"appearance {self.name!r}: needs building and roof colours")
+        for field, low, high in (("camera_height_m", 0.3, 5.0), ("camera_pitch_deg", -45.0, 45.0),
+                                 ("camera_fov_deg", 1.0, 170.0)):
+            v = getattr(self, field)
+            if v is not None and not low <= v <= high:
+                raise ValueError(f"appearance {self.name!r}: {field} {v} is outside "
+                                 f"[{low}, {high}]")
+
+    @property
+    def centre_line(self) -> RGB:
+        """The centre line's colour."""
+        return self.marking_color if self.centre_line_color is None else self.centre_line_color
 
     # ---- derived ------------------------------------------------------------------------
 
@@ -231,8 +251,19 @@ def _make_presets() -> dict[str, Appearance]:
                        grass_color=(0.24, 0.36, 0.15), road_color=(0.27, 0.27, 0.28))
     foggy = replace(overcast, name="foggy", haze_density=0.02,
                     sky_horizon=(0.70, 0.71, 0.72), sky_zenith=(0.64, 0.65, 0.67))
-    return {p.name: p for p in (noon, morning, evening, overcast, foggy)}
+    # The look of CARLA's towns in the paper's frames (../shared/datasets/vqa-ad): light
+    # grey concrete, a yellow dashed centre line and no edge lines, a high sun casting
+    # long shadows, paler haze; the camera lower than whydrive's and pitched down to the
+    # road (the road's vanishing point sits near the middle of CARLA's frames).
+    pale_sky = {**sky_lighting(40.0, haze=1.1), "sky_zenith": (0.62, 0.70, 0.80),
+                "sky_horizon": (0.84, 0.86, 0.87), "haze_density": 0.006}
+    carla = replace(noon, name="carla-like", sun_azimuth_deg=-135.0, sun_elevation_deg=40.0,
+                    **pale_sky, road_color=(0.58, 0.58, 0.56), marking_color=(0.86, 0.86, 0.84),
+                    centre_line_color=(0.80, 0.64, 0.16), edge_lines=False,
+                    sidewalk_color=(0.60, 0.59, 0.56), curb_color=(0.66, 0.65, 0.62),
+                    texture_noise=0.6, camera_height_m=1.3, camera_pitch_deg=-12.0)
+    return {p.name: p for p in (noon, morning, evening, overcast, foggy, carla)}
 
 
 PRESETS: dict[str, Appearance] = _make_presets()
-"""The fixed looks: noon, morning, evening, overcast, foggy."""
+"""The fixed looks: noon, morning, evening, overcast, foggy, carla-like."""

@@ -170,7 +170,8 @@ def boxes_in_frustum(clip: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nda
 class Camera:
     """A forward-looking camera mounted on the car, rendering `town` as RGB frames.
 
-    `fov_deg` is the horizontal field of view; `pitch_deg` tilts the camera up. `seed` fixes
+    `fov_deg` is the horizontal field of view; `pitch_deg` tilts the camera up (an
+    appearance with `camera_*` fields set fixes these itself). `seed` fixes
     the surface noise, the per-object colour variation, the clouds and the extra scenery;
     with the same seed, appearance and pose, frames are identical. Use as a context manager,
     or call `close()` to free the GL context. Building the scene takes about a second.
@@ -186,10 +187,14 @@ class Camera:
             raise ValueError(f"fov_deg must be within [1, 170], got {fov_deg}")
         self.town = town if isinstance(town, Town) else Town.named(town)
         self.width, self.height = int(width), int(height)
-        self.fov_deg = float(fov_deg)
-        self.mount_height_m = float(mount_height_m)
-        self.pitch = math.radians(pitch_deg)
         self.appearance = _resolve_appearance(appearance)
+        # A look that fixes the mount (the carla-like one) overrides the arguments.
+        app = self.appearance
+        self.fov_deg = float(fov_deg if app.camera_fov_deg is None else app.camera_fov_deg)
+        self.mount_height_m = float(mount_height_m if app.camera_height_m is None
+                                    else app.camera_height_m)
+        self.pitch = math.radians(pitch_deg if app.camera_pitch_deg is None
+                                  else app.camera_pitch_deg)
         self.seed = int(seed)
         self.scene: SceneMesh = _scene(self.town, self.appearance, self.seed)
         self._proj = perspective(self.fov_deg, self.width / self.height, NEAR_M, FAR_M)

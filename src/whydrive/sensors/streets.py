@@ -184,14 +184,15 @@ def _road(b: MeshBuilder, ctx: BuildContext, road: Road) -> None:
             # (No face down to the grass at the sidewalk's outer edge: it faces away from
             # every road, so the camera never sees it.)
             _sidewalk(b, ctx, piece, s, side)
-            edge = side * (w - _EDGE_LINE_IN_M)
-            _flat_strip(b, piece, s, [edge - _LINE_W / 2, edge + _LINE_W / 2], MARK_Z,
-                        app.marking_color, PRIO_MARK)
+            if app.edge_lines:
+                edge = side * (w - _EDGE_LINE_IN_M)
+                _flat_strip(b, piece, s, [edge - _LINE_W / 2, edge + _LINE_W / 2], MARK_Z,
+                            app.marking_color, PRIO_MARK)
         for a, c in dashes:
             lo, hi = max(a, offset), min(c, offset + L)
             if hi - lo > 0.05:
                 _flat_strip(b, piece, sample_s(piece, lo - offset, hi - offset),
-                            [-_LINE_W / 2, _LINE_W / 2], MARK_Z, app.marking_color, PRIO_MARK)
+                            [-_LINE_W / 2, _LINE_W / 2], MARK_Z, app.centre_line, PRIO_MARK)
         offset += L
     _stop_lines(b, ctx, road)
 

@@ -243,3 +243,26 @@ def test_carla_like_look_what_a_viewer_sees(town01: Town) -> None:
     # f tan(12 deg) = 68 px higher in the frame than with a level camera.
     top = {k: int(np.flatnonzero(_yellow(frames[k]).any(axis=1))[0]) for k in ("carla", "level")}
     assert 45 < top["level"] - top["carla"] < 90, top
+
+
+def test_wide_looks_span_carla_and_keep_random_as_it_was() -> None:
+    looks = [Appearance.wide(seed) for seed in range(60)]
+    assert Appearance.wide(7) == Appearance.wide(7) and looks[0] != looks[1]
+    # On top of random's own draws, which stay as they were (recorded drives depend on them).
+    drawn = {"name", "road_color", "centre_line_color", "edge_lines", "camera_height_m",
+             "camera_pitch_deg", "camera_fov_deg", "sky_zenith", "sky_horizon", "haze_density"}
+    for seed, look in enumerate(looks[:10]):
+        base = Appearance.random(seed)
+        for f in dataclasses.fields(Appearance):
+            if f.name not in drawn:
+                assert getattr(look, f.name) == getattr(base, f.name), f.name
+    yellow = [lk.centre_line[0] - lk.centre_line[2] > 0.3 for lk in looks]
+    assert 10 < sum(yellow) < 50
+    assert 10 < sum(lk.edge_lines for lk in looks) < 50
+    road = [lk.road_color[0] for lk in looks]
+    assert min(road) < 0.3 and max(road) > 0.55  # dark asphalt to CARLA's light concrete
+    for name, low, high in (("camera_height_m", 1.2, 2.4), ("camera_pitch_deg", -12.0, 2.0),
+                            ("camera_fov_deg", 70.0, 110.0)):
+        v = [getattr(lk, name) for lk in looks]
+        span = high - low
+        assert low <= min(v) < low + 0.2 * span and high - 0.2 * span < max(v) <= high, name

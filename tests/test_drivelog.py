@@ -95,6 +95,21 @@ def test_unknown_drive_log_version(tmp_path):
         DriveLog(tmp_path)
 
 
+def test_wide_looks_are_drawn_per_episode_with_their_camera_mount(tmp_path):
+    from whydrive.sensors import Appearance
+
+    cfg = DriveConfig(town="town02", driver="expert", routes=2, seed=4, width=96, height=72,
+                      appearance="wide", route_max_m=300, fps=10)
+    record_drives(cfg, tmp_path, progress=False)
+    log = DriveLog(tmp_path)
+    looks = [ep["appearance"] for ep in log.episodes]
+    for k, look in enumerate(looks):
+        want = Appearance.wide(cfg.episode_seed(k))
+        assert look["name"] == want.name and look["camera_pitch_deg"] == want.camera_pitch_deg
+        assert look["camera_height_m"] == want.camera_height_m
+    assert looks[0] != looks[1]
+
+
 def test_recorded_rows_carry_the_ground_truth(tmp_path):
     cfg = DriveConfig(town="town02", driver="expert", routes=1, seed=3, width=96, height=72,
                       appearance="noon", route_max_m=300)

@@ -38,7 +38,9 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
           width: int = typer.Option(640, "--width"),
           height: int = typer.Option(480, "--height"),
           appearance: str = typer.Option("random", "--appearance",
-                                         help="random (per episode) or a preset name"),
+                                         help="random (per episode), wide (random, spread "
+                                              "wider: road lines, sky, camera mount) or a "
+                                              "preset name"),
           frames: str = typer.Option(None, "--frames", show_default="video",
                                      help="how frames are stored: video (one H.264 MP4 per "
                                           "episode), jpeg (a file per frame) or both"),
@@ -76,7 +78,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if fps not in CAMERA_FPS:
         _fail(f"--fps is {fps}, expected one of {', '.join(map(str, CAMERA_FPS))} (a whole "
               f"number of 30 Hz physics ticks per frame)")
-    _choice("--appearance", appearance, ("random", *PRESETS))
+    _choice("--appearance", appearance, ("random", "wide", *PRESETS))
     _choice("--traffic", traffic, ("none", "light", "busy"))
     if frames is None:
         frames = "video" if video else "jpeg"

@@ -1,8 +1,9 @@
 """Recording drives: the camera at 30 frames/s plus every tick's state, action and truth.
 
 Episode k of a drive uses env seed `seed * 1_000_003 + k` (its route) and, with
-appearance "random", `Appearance.random(seed * 1_000_003 + k)`, so any episode can be
-re-driven alone, resumed, or given to any worker with the same result.
+appearance "random", `Appearance.random(seed * 1_000_003 + k)` ("wide": `Appearance.wide`
+of the same seed), so any episode can be re-driven alone, resumed, or given to any worker
+with the same result.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ import numpy as np
 
 from whydrive.config import EnvConfig, to_dict
 from whydrive.drivelog.writer import FRAME_STORES, INFO_PATH, DriveLogWriter
+
+RANDOM_LOOKS = ("random", "wide")
+"""Appearances drawn per episode from its seed."""
 
 DEFAULT_AGENT = "models/agent-town01"
 """`whydrive drive`'s default model, recorded as this string; it is loaded from the
@@ -54,7 +58,8 @@ class DriveConfig:
     fps: int = 30
     """Camera rate; the physics runs at 30 Hz, so 30 means a frame every tick."""
     appearance: str = "random"
-    """random (a new look per episode, from its seed) or a preset name."""
+    """random (a new look per episode, from its seed), wide (the same, spread wider: road
+    surfaces and lines, sky, the camera's mount; `Appearance.wide`) or a preset name."""
     jpeg_quality: int = 90
     frames: str = "video"
     """How the camera frames are stored: video (one H.264 MP4 per episode, frames decoded
@@ -132,7 +137,7 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
     if not 0 < cfg.route_min_m < cfg.route_max_m:
         raise ValueError(f"route_max_m is {cfg.route_max_m}, expected more than route_min_m "
                          f"({cfg.route_min_m} m, which must be positive)")
-    if cfg.appearance != "random":
+    if cfg.appearance not in RANDOM_LOOKS:
         from whydrive.sensors.appearance import Appearance
 
         Appearance.preset(cfg.appearance)
@@ -206,12 +211,13 @@ def episode_camera(cfg: DriveConfig, town, k: int, camera=None):
 
     seed = cfg.episode_seed(k)
     look = (Appearance.random(seed) if cfg.appearance == "random"
+            else Appearance.wide(seed) if cfg.appearance == "wide"
             else Appearance.preset(cfg.appearance))
     if camera is None or camera.appearance != look:
         if camera is not None:
             camera.close()
         camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
-                        seed=seed if cfg.appearance == "random" else 0)
+                        seed=seed if cfg.appearance in RANDOM_LOOKS else 0)
     return camera, look
 
 

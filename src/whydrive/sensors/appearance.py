@@ -173,6 +173,36 @@ class Appearance:
             prop_density=float(rng.uniform(0.3, 1.6)),
         )
 
+    @classmethod
+    def wide(cls, seed: int) -> Appearance:
+        """`random(seed)`'s look spread wider, over CARLA's towns and beyond: asphalt from
+        dark to light concrete, the centre line yellow or white, edge lines or none, a pale
+        hazy sky now and then, and the camera's mount drawn too (1.2-2.4 m up, pitched -12
+        to +2 degrees, 70-110 degrees of field of view). Same seed, same look; `random`'s
+        own draws are untouched (this one draws from its own stream on top)."""
+        base = cls.random(seed)
+        rng = np.random.default_rng([seed, 18])
+        road = (float(rng.uniform(0.22, 0.36)) if rng.uniform() < 0.5
+                else float(rng.uniform(0.42, 0.64)))
+        road_color = _jitter((road, road, road * 0.97), rng, 0.05, 0.5, 0.05)
+        yellow = rng.uniform() < 0.5
+        centre = (_jitter((0.82, 0.66, 0.18), rng, 0.02, 0.15, 0.12) if yellow
+                  else base.marking_color)
+        extra: dict = {}
+        if rng.uniform() < 0.35:
+            # Pale, hazy daylight (CARLA's): the sky washed towards grey-white.
+            pale = float(rng.uniform(0.4, 0.9))
+            grey = np.array([0.86, 0.87, 0.88])
+            extra = {"sky_zenith": _rgb(np.asarray(base.sky_zenith) * (1 - pale) + grey * pale),
+                     "sky_horizon": _rgb(np.asarray(base.sky_horizon) * (1 - pale)
+                                         + grey * pale),
+                     "haze_density": base.haze_density * float(rng.uniform(1.0, 2.5))}
+        return replace(base, name=f"wide-{seed}", road_color=road_color,
+                       centre_line_color=centre, edge_lines=bool(rng.uniform() < 0.5),
+                       camera_height_m=round(float(rng.uniform(1.2, 2.4)), 3),
+                       camera_pitch_deg=round(float(rng.uniform(-12.0, 2.0)), 2),
+                       camera_fov_deg=round(float(rng.uniform(70.0, 110.0)), 1), **extra)
+
 
 _EXPOSURE_TARGET = 0.95
 

@@ -31,14 +31,20 @@ def bench_render(as_json: bool = typer.Option(True, "--json/--no-json"),
                  runs: int = typer.Option(5, "--runs"),
                  traffic: str = typer.Option("none", "--traffic",
                                              help="none, light or busy: every actor drawn, "
-                                                  "and the ID pass for their boxes")) -> None:
+                                                  "and the ID pass for their boxes"),
+                 appearance: str = typer.Option("noon", "--appearance",
+                                                help="a preset name, e.g. carla-like")) -> None:
     """Camera frames per second at 640x480, full town scene, readback included."""
     _at_least("--runs", runs, 1)
     _choice("--traffic", traffic, ("none", "light", "busy"))
+    from whydrive.sensors.appearance import PRESETS
     from whydrive.sensors.camera import benchmark_fps
 
-    typer.echo(json.dumps(benchmark_fps(runs=runs,
-                                        traffic=None if traffic == "none" else traffic)))
+    _choice("--appearance", appearance, tuple(PRESETS))
+    out = benchmark_fps(runs=runs, traffic=None if traffic == "none" else traffic,
+                        appearance=appearance)
+    out["appearance"] = appearance
+    typer.echo(json.dumps(out))
 
 
 @bench_app.command("vqa")

@@ -114,6 +114,44 @@ def test_members_answer_with_their_mean_probabilities(own_dataset, tmp_path):
     assert np.allclose(probs, expected, atol=1e-5)
 
 
+def test_training_can_start_from_a_checkpoint(checkpoint, own_dataset, tmp_path):
+    import dataclasses
+
+    from whydrive.vqa.train import model_from_checkpoint
+
+    _, start = load_checkpoint(checkpoint)
+    with one_torch_thread():
+        # No epoch of training at all: the model is the checkpoint's, weight for weight.
+        same = train_vqa(own_dataset, "", small_strong(),
+                         small_training(epochs=0, init=str(checkpoint)), progress=False,
+                         save=False)
+        tuned = train_vqa(own_dataset, "", small_strong(),
+                          small_training(epochs=1, init=str(checkpoint)), progress=False,
+                          save=False)
+        fresh = train_vqa(own_dataset, "", small_strong(), small_training(epochs=1),
+                          progress=False, save=False)
+    for k, v in start["state_dict"].items():
+        assert torch.equal(same["state_dict"][k], v), k
+    # Its first epoch starts where the checkpoint's training ended, far below a fresh start;
+    # and it keeps the start unless an epoch does better on validation.
+    assert tuned["history"][0]["train_loss"] < 0.5 * fresh["history"][0]["train_loss"]
+    if tuned["best_epoch"] == -1:
+        assert all(torch.equal(tuned["state_dict"][k], v) for k, v in start["state_dict"].items())
+    model_from_checkpoint(tuned)
+    # Another model config, or other answers, is refused in one sentence.
+    other = dataclasses.replace(small_strong(), head_hidden=small_strong().head_hidden + 8)
+    with pytest.raises(ValueError, match="model config differs"):
+        train_vqa(own_dataset, "", other, small_training(epochs=0, init=str(checkpoint)),
+                  progress=False, save=False)
+    data = tmp_path / "ds"
+    shutil.copytree(own_dataset, data)
+    answers = json.loads((data / "answers.json").read_text())
+    (data / "answers.json").write_text(json.dumps(answers[::-1]))
+    with pytest.raises(ValueError, match="same order"):
+        train_vqa(data, "", small_strong(), small_training(epochs=0, init=str(checkpoint)),
+                  progress=False, save=False)
+
+
 def test_checkpoint_from_other_code_is_refused(checkpoint, tmp_path):
     shutil.copytree(checkpoint, tmp_path / "m")
     load_checkpoint(tmp_path / "m")  # the copy loads as it is

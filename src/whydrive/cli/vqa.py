@@ -184,8 +184,12 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
                  split: str = typer.Option("all", "--split", help="split to fold"),
                  folds: int = typer.Option(5, "--folds"),
                  seed: int = typer.Option(0, "--seed"),
+                 init: Path = typer.Option(None, "--init",
+                                           help="a checkpoint to fine-tune in every fold "
+                                                "(its model config is used)"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
-    """K-fold cross-validation by segment (e.g. on the imported VQA-AD frames)."""
+    """K-fold cross-validation by segment (e.g. on the imported VQA-AD frames); with --init,
+    each fold fine-tunes that model (e.g. one trained on whydrive's frames)."""
     _choice("--model", model, MODEL_KINDS)
     _at_least("--folds", folds, 2)
     _seed(seed)
@@ -197,15 +201,27 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
     if len(segments[fewest]) < folds:
         _fail(f"--folds is {folds}, but category {fewest!r} of {data / (split + '.csv')} has "
               f"{len(segments[fewest])} segment(s); expected at most that many folds")
+    mcfg = None
+    if init is not None:
+        ckpt = _vqa_checkpoint(init)
+        from whydrive.config import from_dict
+        from whydrive.vqa.models import ModelConfig
+
+        mcfg = from_dict(ModelConfig, ckpt["model_config"], where=f"{init}: model_config")
+        model = mcfg.kind
     _out_dir("--out", out)
     _torch_setup()
+    from dataclasses import replace
+
     from whydrive.vqa.crossval import cross_validate
     from whydrive.vqa.train import config_for, train_config_for
 
+    tcfg = train_config_for(model, data, seed=seed)
+    if init is not None:
+        tcfg = replace(tcfg, init=str(init))
     with _removed_on_failure(out):
         try:
-            res = cross_validate(data, out, config_for(model),
-                                 train_config_for(model, data, seed=seed), split=split,
+            res = cross_validate(data, out, mcfg or config_for(model), tcfg, split=split,
                                  folds=folds, progress=not as_json)
         except ValueError as e:
             _fail(str(e))

@@ -72,8 +72,9 @@ def cross_validate(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: T
         correct += res["correct"]
         total += res["n"]
         if baselines:
+            # From scratch: the baseline says what the questions alone give on this data.
             train_vqa(data, out / f"fold{k}-question-only", baseline(mcfg, "question_only"),
-                      fold_cfg, progress=progress)
+                      replace(fold_cfg, init=None), progress=progress)
             rb = evaluate_vqa(out / f"fold{k}-question-only", data, test_split, None,
                               baselines=False, progress=progress)
             q_only.append(rb["accuracy"])

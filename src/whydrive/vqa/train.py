@@ -70,6 +70,10 @@ class TrainConfig:
     their mean probabilities. They share the frozen image features, so each extra member
     costs one more training run but next to nothing per answer."""
     seed: int = 0
+    init: str | None = None
+    """A checkpoint directory to start from (fine-tuning, e.g. a model trained on whydrive's
+    frames then on CARLA's): member k starts from its member k (mod its count). It must be
+    of the same model config, with the dataset's answers in the same order."""
 
 
 class Ensemble(nn.Module):
@@ -356,6 +360,12 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     rng = random.Random(seed)
     best = {"val_loss": float("inf"), "epoch": -1, "state": None}
+    if tcfg.init and val_ex:
+        # Fine-tuning: the start is a candidate too, so that training never leaves a model
+        # worse on validation than the one it began from.
+        lg, tg = _logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame)
+        best = {"val_loss": F.cross_entropy(lg, tg, ignore_index=-100).item(), "epoch": -1,
+                "state": {k: v.clone() for k, v in model.state_dict().items()}}
     history = []
     groups: dict[str, list[int]] = {}
     for k, e in enumerate(train_ex):
@@ -402,7 +412,8 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
                 break
         elif epoch - best["epoch"] >= tcfg.patience:
             break
-    model.load_state_dict(best["state"])
+    if best["state"] is not None:  # (None: no epoch at all)
+        model.load_state_dict(best["state"])
     return model, history, best["epoch"]
 
 
@@ -448,11 +459,18 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
                          f"model needs a scene dataset (`dataset build --protocol scene`)")
     batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
+    starts = _init_weights(tcfg.init, mcfg, answers, data) if tcfg.init else None
     fitted = []
     for k in range(tcfg.members):
         if k:
             torch.manual_seed(tcfg.seed + k)
         model = build_model(mcfg, encoder.channels, grid_hw, vocab, len(answers))
+        if starts is not None:
+            try:
+                model.load_state_dict(starts[k % len(starts)])
+            except RuntimeError as e:
+                raise ValueError(f"{tcfg.init}: its weights do not fit a model for {data} "
+                                 f"({str(e).splitlines()[0]})") from None
         desc = f"train {mcfg.kind}" + (f" {k + 1}/{tcfg.members}" if tcfg.members > 1 else "")
         # Heads learn on one thread: reductions split over threads round differently, so
         # one thread gives the same weights on any machine whatever its core count; and on
@@ -502,6 +520,26 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
                                   "prev_offset_s", "history")},
             indent=1))
     return ckpt
+
+
+def _init_weights(init: str, mcfg: ModelConfig, answers: list[str], data: Path
+                  ) -> list[dict[str, torch.Tensor]]:
+    """Each member's weights of the checkpoint `init` (`TrainConfig.init`), checked against
+    the model to train."""
+    _, ckpt = load_checkpoint(init)
+    if from_dict(ModelConfig, ckpt["model_config"]) != mcfg:
+        raise ValueError(f"{init}: its model config differs from the one to train; train "
+                         f"with the checkpoint's own (`vqa crossval --init` takes it)")
+    if ckpt["answers"] != answers:
+        raise ValueError(f"{init}: its answers are not {data / 'answers.json'}'s, in the same "
+                         f"order; expected a checkpoint trained on the same answer set")
+    weights = {k: v.float() if v.is_floating_point() else v
+               for k, v in ckpt["state_dict"].items()}
+    n = int(ckpt.get("members", 1))
+    if n == 1:
+        return [weights]
+    return [{k[len(f"members.{j}."):]: v for k, v in weights.items()
+             if k.startswith(f"members.{j}.")} for j in range(n)]
 
 
 def _refusal(items: list[Item], answers: list[str], sentences: SentenceEmbeddings | None

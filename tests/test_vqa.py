@@ -125,9 +125,8 @@ def test_training_can_start_from_a_checkpoint(checkpoint, own_dataset, tmp_path)
         same = train_vqa(own_dataset, "", small_strong(),
                          small_training(epochs=0, init=str(checkpoint)), progress=False,
                          save=False)
-        tuned = train_vqa(own_dataset, "", small_strong(),
-                          small_training(epochs=1, init=str(checkpoint)), progress=False,
-                          save=False)
+        tuned = train_vqa(own_dataset, tmp_path / "tuned", small_strong(),
+                          small_training(epochs=1, init=str(checkpoint)), progress=False)
         fresh = train_vqa(own_dataset, "", small_strong(), small_training(epochs=1),
                           progress=False, save=False)
     for k, v in start["state_dict"].items():
@@ -138,6 +137,13 @@ def test_training_can_start_from_a_checkpoint(checkpoint, own_dataset, tmp_path)
     if tuned["best_epoch"] == -1:
         assert all(torch.equal(tuned["state_dict"][k], v) for k, v in start["state_dict"].items())
     model_from_checkpoint(tuned)
+    # Its baselines train from scratch (they are other models than the checkpoint's).
+    from whydrive.vqa.evaluate import evaluate_vqa
+
+    with one_torch_thread():
+        res = evaluate_vqa(tmp_path / "tuned", own_dataset, "test", None, baselines=True,
+                           progress=False)
+    assert set(res["baselines"]) >= {"question_only"}
     # Another model config, or other answers, is refused in one sentence.
     other = dataclasses.replace(small_strong(), head_hidden=small_strong().head_hidden + 8)
     with pytest.raises(ValueError, match="model config differs"):

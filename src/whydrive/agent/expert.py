@@ -248,7 +248,7 @@ class ExpertDriver:
                 stops.append(gap)
             line = hz[4] * LIGHT_RANGE_M
             if (v_lead < 1.0 and hz[3] > 0.5 and line >= cfg.stop_gap_m
-                    and line <= hz[1] * LEAD_RANGE_M < line + cfg.box_m):
+                    and line <= hz[1] * LEAD_RANGE_M < line + cfg.box_m + cfg.car_gap_m):
                 # A queue beyond the stop line: wait at the line rather than stand in the
                 # junction, where crossing traffic and people walk when the light turns.
                 # (Only beyond it: a car creeping up to the line ahead is followed.)

@@ -174,8 +174,10 @@ def evaluate_vqa(model_dir: str | Path, data: str | Path, split: str = "test",
         for which in which_baselines:
             # An image-only model has nothing but the image: swapping it would be noise. A
             # baseline trains one answer head: it shows where the answers come from, and
-            # the model's extra heads would multiply its cost, not change that.
-            bt = replace(tcfg, members=1)
+            # the model's extra heads would multiply its cost, not change that. It trains
+            # from scratch, even for a fine-tuned model (`init`): what the questions alone
+            # (or the images alone) give on this data.
+            bt = replace(tcfg, members=1, init=None)
             bt = replace(bt, image_swap=0.0) if which == "image_only" else bt
             b = train_vqa(tdata, "", baseline(mcfg, which), bt, progress=progress, save=False)
             from whydrive.vqa.train import model_from_checkpoint

@@ -196,7 +196,7 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
         for which in ("question_only", "image_only"):
-            bt = replace(tcfg, members=1, image_swap=0.0)
+            bt = replace(tcfg, members=1, image_swap=0.0, init=None)  # from scratch
             bm, b = baseline_model(Path(model_dir), tdata, baseline(mcfg, which), bt, which,
                                    progress)
             bp, _ = predict_scene(bm, b, data, items, progress)

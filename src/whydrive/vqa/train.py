@@ -438,7 +438,11 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     np.random.seed(tcfg.seed)
     items = read_split(data, tcfg.split)
     answers = json.loads((data / "answers.json").read_text())
-    vocab = Vocabulary.from_questions([i.question for i in items])
+    start = load_checkpoint(tcfg.init)[1] if tcfg.init else None
+    # Fine-tuning keeps the checkpoint's words (new ones read as unknown), so that its
+    # embeddings still mean what they meant.
+    vocab = (Vocabulary.from_tokens(start["vocab"]) if start is not None
+             else Vocabulary.from_questions([i.question for i in items]))
     # Features are cached once through ONNX Runtime where it runs (about 3x faster on two
     # cores; equal to torch's within 2e-5, far below the cache's float16 rounding).
     encoder = make_runtime_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights,
@@ -459,7 +463,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
                          f"model needs a scene dataset (`dataset build --protocol scene`)")
     batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
-    starts = _init_weights(tcfg.init, mcfg, answers, data) if tcfg.init else None
+    starts = _init_weights(start, tcfg.init, mcfg, answers, data) if start else None
     fitted = []
     for k in range(tcfg.members):
         if k:
@@ -522,11 +526,10 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     return ckpt
 
 
-def _init_weights(init: str, mcfg: ModelConfig, answers: list[str], data: Path
+def _init_weights(ckpt: dict, init: str, mcfg: ModelConfig, answers: list[str], data: Path
                   ) -> list[dict[str, torch.Tensor]]:
-    """Each member's weights of the checkpoint `init` (`TrainConfig.init`), checked against
-    the model to train."""
-    _, ckpt = load_checkpoint(init)
+    """Each member's weights of the checkpoint `ckpt` (loaded from `init`,
+    `TrainConfig.init`), checked against the model to train."""
     if from_dict(ModelConfig, ckpt["model_config"]) != mcfg:
         raise ValueError(f"{init}: its model config differs from the one to train; train "
                          f"with the checkpoint's own (`vqa crossval --init` takes it)")

@@ -32,7 +32,6 @@ import os
 import shutil
 import subprocess
 import tempfile
-import weakref
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cached_property
@@ -219,11 +218,6 @@ def lane_index(lane: Lane) -> LaneIndex:
     return (lane.start, lane.end, 0)
 
 
-_NETS: weakref.WeakKeyDictionary[Town, dict[tuple[frozenset[str], Path], SumoNet]] = (
-    weakref.WeakKeyDictionary())
-"""The nets read in this process, by town (towns do not change once built)."""
-
-
 class SumoNet:
     """A town's SUMO network (built or found in the cache) and the lane maps.
 
@@ -259,9 +253,10 @@ class SumoNet:
             raise ValueError(f"signalised junctions {sorted(unknown)} are not junctions of town "
                              f"{town.name!r}: expected ids among {sorted(town.junction_by_id)}")
         root = cache if cache is not None else cache_dir()
-        # Every traffic reset builds its town's net: read once per process, not once per
-        # reset (hashing the town and parsing its XML were a tenth of a busy episode).
-        mine = _NETS.setdefault(town, {})
+        # Every traffic reset builds its town's net: read once per town object, not once
+        # per reset (hashing the town and parsing its XML were a tenth of a busy episode).
+        # Kept on the town itself, so that the two go together (a net refers to its town).
+        mine = town.__dict__.setdefault("_sumo_nets", {})
         net = mine.get((signalised, root))
         if net is not None and net.path.exists():
             return net

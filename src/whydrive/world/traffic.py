@@ -895,6 +895,8 @@ class Traffic:
             return
         api = self._api
         sync = (self.tick + 1) % TICKS_PER_SUMO_STEP == 0
+        if ego_x is not None:
+            self._ego_pose = (ego_x, ego_y)  # every tick: the jaywalkers look at it
         if sync:
             self._place_ego(ego_x, ego_y, ego_yaw, ego_speed)
             if self._ego and self._ped_ids:
@@ -941,7 +943,6 @@ class Traffic:
                 self._ego = False
             else:
                 api.vehicle.setPreviousSpeed(self._ego_id, ego_speed)
-                self._ego_pose = (ego_x, ego_y)
         elif self._ego:
             api.vehicle.remove(self._ego_id)
             self._ego = False

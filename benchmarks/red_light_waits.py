@@ -22,11 +22,10 @@ import numpy as np
 
 from whydrive.agent.expert import ExpertDriver
 from whydrive.config import EnvConfig
-from whydrive.env.town_env import TownDriveEnv
+from whydrive.env.town_env import STOPPED_MPS, TownDriveEnv
 from whydrive.world.traffic import DT
 
 WAIT_LINE_M = 30.0
-STOPPED_MPS = 0.1
 
 
 def _phase_kind(traffic, junction: str) -> str:

@@ -13,3 +13,14 @@ VQA_DIR = MODELS / "vqa-town01"
 """The committed explainer: the default `--model` of `vqa ask`, `serve` and `bench vqa`."""
 SCENE_VQA_DIR = MODELS / "vqa-scene-town01"
 """The committed scene explainer (questions about traffic): `serve --traffic`'s default."""
+
+
+def new_top(path: Path) -> Path | None:
+    """The outermost of `path` and its parents that does not exist yet (None: it exists):
+    what to remove so that a failed command leaves nothing behind."""
+    top = None
+    for p in (path, *path.parents):
+        if p.exists():
+            break
+        top = p
+    return top

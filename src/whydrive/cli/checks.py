@@ -11,6 +11,8 @@ from typing import Any, NoReturn
 
 import typer
 
+from whydrive.paths import new_top
+
 MAX_FRAME_SIDE = 8192
 
 def _error_line(msg: str) -> None:
@@ -85,23 +87,13 @@ def _out_file(flag: str, path: Path, suffixes: tuple[str, ...] = ()) -> None:
     _writable_place(flag, path, path.parent)
 
 
-def _new_top(path: Path) -> Path | None:
-    """The outermost of `path` and its parents that does not exist yet (None: it exists)."""
-    top = None
-    for p in (path, *path.parents):
-        if p.exists():
-            break
-        top = p
-    return top
-
-
 @contextmanager
 def _removed_on_failure(path: Path | None, keep: Callable[[], bool] | None = None
                         ) -> Iterator[None]:
     """If the body fails, remove what it made of `path` when `path` did not exist before
     (and `keep()` is not true: something worth resuming), so a failed command leaves no
     new, half-written output."""
-    top = None if path is None else _new_top(path)
+    top = None if path is None else new_top(path)
     try:
         yield
     except BaseException:

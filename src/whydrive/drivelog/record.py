@@ -20,6 +20,7 @@ import numpy as np
 
 from whydrive.config import EnvConfig, to_dict
 from whydrive.drivelog.writer import FRAME_STORES, INFO_PATH, DriveLogWriter
+from whydrive.paths import new_top as _new_top
 
 RANDOM_LOOKS = ("random", "wide")
 """Appearances drawn per episode from its seed."""
@@ -164,16 +165,6 @@ def _check_out(out: Path) -> None:
     if out.is_dir() and not (out / INFO_PATH).exists() and any(out.iterdir()):
         raise ValueError(f"{out}: holds files but no drive log ({INFO_PATH}); expected a new, "
                          f"empty or drive log directory")
-
-
-def _new_top(path: Path) -> Path | None:
-    """The outermost of `path` and its parents that does not exist yet (None: it exists)."""
-    top = None
-    for p in (path, *path.parents):
-        if p.exists():
-            break
-        top = p
-    return top
 
 
 def _one_line(e: BaseException) -> str:

@@ -438,7 +438,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     np.random.seed(tcfg.seed)
     items = read_split(data, tcfg.split)
     answers = json.loads((data / "answers.json").read_text())
-    start = load_checkpoint(tcfg.init)[1] if tcfg.init else None
+    start_model, start = load_checkpoint(tcfg.init) if tcfg.init else (None, None)
     # Fine-tuning keeps the checkpoint's words (new ones read as unknown), so that its
     # embeddings still mean what they meant.
     vocab = (Vocabulary.from_tokens(start["vocab"]) if start is not None
@@ -463,7 +463,8 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
                          f"model needs a scene dataset (`dataset build --protocol scene`)")
     batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
-    starts = _init_weights(start, tcfg.init, mcfg, answers, data) if start else None
+    starts = (_init_weights(start_model, start, tcfg.init, mcfg, answers, data)
+              if start else None)
     fitted = []
     for k in range(tcfg.members):
         if k:
@@ -526,23 +527,18 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     return ckpt
 
 
-def _init_weights(ckpt: dict, init: str, mcfg: ModelConfig, answers: list[str], data: Path
-                  ) -> list[dict[str, torch.Tensor]]:
-    """Each member's weights of the checkpoint `ckpt` (loaded from `init`,
-    `TrainConfig.init`), checked against the model to train."""
+def _init_weights(model: nn.Module, ckpt: dict, init: str, mcfg: ModelConfig,
+                  answers: list[str], data: Path) -> list[dict[str, torch.Tensor]]:
+    """Each member's weights of the checkpoint (`model`, `ckpt`) loaded from `init`
+    (`TrainConfig.init`), checked against the model to train."""
     if from_dict(ModelConfig, ckpt["model_config"]) != mcfg:
         raise ValueError(f"{init}: its model config differs from the one to train; train "
                          f"with the checkpoint's own (`vqa crossval --init` takes it)")
     if ckpt["answers"] != answers:
         raise ValueError(f"{init}: its answers are not {data / 'answers.json'}'s, in the same "
                          f"order; expected a checkpoint trained on the same answer set")
-    weights = {k: v.float() if v.is_floating_point() else v
-               for k, v in ckpt["state_dict"].items()}
-    n = int(ckpt.get("members", 1))
-    if n == 1:
-        return [weights]
-    return [{k[len(f"members.{j}."):]: v for k, v in weights.items()
-             if k.startswith(f"members.{j}.")} for j in range(n)]
+    members = model.members if isinstance(model, Ensemble) else [model]
+    return [m.state_dict() for m in members]
 
 
 def _refusal(items: list[Item], answers: list[str], sentences: SentenceEmbeddings | None

@@ -304,8 +304,7 @@ class Traffic:
         self.seed = seed
         self.net: SumoNet | None = None
         self.tick = 0
-        self._sumo_steps = 0
-        self._sumo_tick = 0  # the tick SUMO's state is of
+        self._sumo_steps = 0  # SUMO's state is of tick _sumo_steps * TICKS_PER_SUMO_STEP
         self._api = None
         # Filled while setting up, then split into constants and per-tick columns.
         self._actors = np.zeros(cfg.n_actors, dtype=ACTOR_DTYPE)
@@ -371,7 +370,7 @@ class Traffic:
             # One step, so that every actor is on the road when create returns.
             self._api.simulationStep()
             self._sumo_steps = 1
-            self.tick = self._sumo_tick = TICKS_PER_SUMO_STEP
+            self.tick = TICKS_PER_SUMO_STEP
         except BaseException:
             self.close()
             raise
@@ -908,7 +907,6 @@ class Traffic:
             return
         api.simulationStep()
         self._sumo_steps += 1
-        self._sumo_tick = self.tick
         if self._walk_phase and self._sumo_steps * SUMO_DT + 1e-6 >= self._tls_due:
             # The push-buttons work whether or not anyone reads the lights.
             self.lights()
@@ -952,14 +950,14 @@ class Traffic:
         (SUMO's, then the jaywalkers). Its arrays are read-only and never change later."""
         if self._actors_tick == self.tick:
             return self._last
-        if self._read_tick != self._sumo_tick:
+        if self._read_step != self._sumo_steps:
             self._read_sumo()
         out = self._cols_read.copy()
-        if self.tick != self._sumo_tick:
+        since = self.tick - self._sumo_steps * TICKS_PER_SUMO_STEP
+        if since:
             # Carried on from SUMO's last step at its speed and heading (the velocity is 0
             # in every row SUMO does not move).
-            dt = (self.tick - self._sumo_tick) * DT
-            out[:2] += self._velocity * dt
+            out[:2] += self._velocity * (since * DT)
         if len(self._jay):
             out[:, self._jay_rows] = np.array(self._jay.positions())
         out.flags.writeable = False
@@ -1004,7 +1002,7 @@ class Traffic:
         velocity[0, rows] = speed * c
         velocity[1, rows] = speed * s
         self._velocity = velocity
-        self._read_tick = self._sumo_tick
+        self._read_step = self._sumo_steps
 
     def _freeze_layout(self) -> None:
         """Fix the per-actor constants and the parked cars once set-up is done."""
@@ -1022,7 +1020,7 @@ class Traffic:
         self._cols0 = np.array([a["x"], a["y"], a["yaw"], a["speed"]])
         self._active0 = np.ones(cfg.n_actors, dtype=bool)
         self._active0.flags.writeable = False
-        self._actors_tick = self._read_tick = -1
+        self._actors_tick = self._read_step = -1
         if self._api is None:
             self._getters = ()
             cols = self._cols0

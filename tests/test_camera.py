@@ -219,6 +219,7 @@ def test_carla_like_look_what_a_viewer_sees(town01: Town) -> None:
     p = pose(*first_pose(town01, into_maneuver(Maneuver.GO_STRAIGHT, 30.0)))
     frames = {}
     for name, app in {"carla": carla, "noon": noon,
+                      "sunlit": dataclasses.replace(carla, shadows=False),
                       "edges": dataclasses.replace(carla, edge_lines=True),
                       "level": dataclasses.replace(carla, camera_pitch_deg=0.0)}.items():
         with Camera(town01, W, H, appearance=app) as c:
@@ -230,9 +231,11 @@ def test_carla_like_look_what_a_viewer_sees(town01: Town) -> None:
     # The centre line is yellow, and only in this look.
     assert _yellow(frames["carla"][low]).sum() > 200
     assert _yellow(frames["noon"][low]).sum() == 0
-    # The asphalt under the car is much lighter than noon's.
+    # The asphalt under the car is much lighter than noon's (in the sun: here a building's
+    # shadow lies across it).
     patch = (slice(H - 30, H), slice(W // 2 - 20, W // 2 + 20))
-    assert frames["carla"][patch].mean() > 1.4 * frames["noon"][patch].mean()
+    assert frames["sunlit"][patch].mean() > 1.4 * frames["noon"][patch].mean()
+    assert frames["carla"][patch].mean() < 0.8 * frames["sunlit"][patch].mean()
     # Edge lines: turned on, bright lines appear near both curbs and nothing else changes
     # much; off (the look), none.
     diff = frames["edges"].astype(int).sum(axis=2) - frames["carla"].astype(int).sum(axis=2)
@@ -250,7 +253,8 @@ def test_wide_looks_span_carla_and_keep_random_as_it_was() -> None:
     assert Appearance.wide(7) == Appearance.wide(7) and looks[0] != looks[1]
     # On top of random's own draws, which stay as they were (recorded drives depend on them).
     drawn = {"name", "road_color", "centre_line_color", "edge_lines", "camera_height_m",
-             "camera_pitch_deg", "camera_fov_deg", "sky_zenith", "sky_horizon", "haze_density"}
+             "camera_pitch_deg", "camera_fov_deg", "sky_zenith", "sky_horizon", "haze_density",
+             "shadows", "render_size", "jpeg_quality", "motion_blur"}
     for seed, look in enumerate(looks[:10]):
         base = Appearance.random(seed)
         for f in dataclasses.fields(Appearance):

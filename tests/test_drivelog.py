@@ -110,6 +110,28 @@ def test_wide_looks_are_drawn_per_episode_with_their_camera_mount(tmp_path):
     assert looks[0] != looks[1]
 
 
+def test_a_look_rendered_larger_is_stored_at_the_drives_size_with_its_boxes(tmp_path):
+    from whydrive.sensors import Appearance
+
+    # The first seeds whose wide look renders at 1038x780 with motion blur.
+    seed = next(s for s in range(100) if Appearance.wide(s * 1_000_003).render_size
+                and Appearance.wide(s * 1_000_003).motion_blur > 0)
+    cfg = DriveConfig(town="town02", driver="expert", routes=1, seed=seed, width=160,
+                      height=120, appearance="wide", route_max_m=250, fps=10, traffic="busy",
+                      frames="jpeg")
+    record_drives(cfg, tmp_path, progress=False)
+    log = DriveLog(tmp_path)
+    assert log.episodes[0]["appearance"]["render_size"] == [1038, 780]
+    from PIL import Image
+
+    first = log.table(0)["image"].iloc[0]
+    assert np.asarray(Image.open(log.frame_ref(first))).shape == (120, 160, 3)
+    actors = log.actors(0)
+    assert len(actors) > 0
+    assert actors["x1"].max() <= 160 + 1e-6 and actors["y1"].max() <= 120 + 1e-6
+    assert (actors["visible_px"] <= actors["box_px"]).all()
+
+
 def test_recorded_rows_carry_the_ground_truth(tmp_path):
     cfg = DriveConfig(town="town02", driver="expert", routes=1, seed=3, width=96, height=72,
                       appearance="noon", route_max_m=300)

@@ -207,7 +207,10 @@ def episode_camera(cfg: DriveConfig, town, k: int, camera=None):
     if camera is None or camera.appearance != look:
         if camera is not None:
             camera.close()
-        camera = Camera(town, width=cfg.width, height=cfg.height, appearance=look,
+        from whydrive.sensors.degrade import render_size
+
+        width, height = render_size(look, (cfg.width, cfg.height))
+        camera = Camera(town, width=width, height=height, appearance=look,
                         seed=seed if cfg.appearance in RANDOM_LOOKS else 0)
     return camera, look
 
@@ -245,26 +248,36 @@ class EpisodeRecorder:
         seed = cfg.episode_seed(k)
         self.camera, look = episode_camera(cfg, self.town, k, self.camera)
         camera = self.camera
+        from whydrive.sensors.degrade import finish_frame
         obs, info = env.reset(seed=seed)
         self._reset_policy()
         self.labeller.reset()
         writer.start_episode(k)
         every = max(1, round(30 / cfg.fps))
+        size, rendered = (cfg.width, cfg.height), (camera.width, camera.height)
         reward, tick = 0.0, 0
+        pose = before = (info["x"], info["y"], info["yaw"])
         while True:
             longitudinal = self.labeller.update(info["speed_mps"])
+            pose = (info["x"], info["y"], info["yaw"])
             if tick % every == 0:
                 row = {"tick": tick, "reward": reward, **{f: info[f] for f in ROW_FIELDS},
                        **frame_causes(self.probe, obs, info, longitudinal, env.config)}
+                scene = () if env.traffic is None else (
+                    env.traffic.actors(), env.traffic.lights(), env.traffic.crossings)
+                # Blur: the same scene from the previous tick's pose (the ego's own motion).
+                previous = (camera.render(*before, *scene) if look.motion_blur > 0 else None)
                 if env.traffic is None:
-                    writer.add_frame(camera.render(info["x"], info["y"], info["yaw"]), row)
+                    writer.add_frame(finish_frame(camera.render(*pose), look, size, previous),
+                                     row)
                 else:
-                    tr = env.traffic
-                    cap = camera.capture(info["x"], info["y"], info["yaw"], tr.actors(),
-                                         tr.lights(), tr.crossings)
+                    cap = camera.capture(*pose, *scene)
                     row.update(traffic_row(info))
-                    writer.add_frame(cap.image, row,
-                                     actor_rows(cap.actors, info, tr.actors().colour))
+                    boxes = cap.actors if rendered == size else resized_boxes(
+                        cap.actors, rendered, size)
+                    writer.add_frame(finish_frame(cap.image, look, size, previous), row,
+                                     actor_rows(boxes, info, scene[0].colour))
+            before = pose
             action = self.policy(obs)
             obs, reward, terminated, truncated, info = env.step(action)
             tick += 1
@@ -341,6 +354,20 @@ def traffic_row(info: dict) -> dict:
             "red_light_violations": int(info["red_light_violations"]),
             "speed_limit_mps": float(info["speed_limit_mps"]),
             "lateral_accel_mps2": float(info["lateral_accel_mps2"])}
+
+
+def resized_boxes(boxes, rendered: tuple[int, int], size: tuple[int, int]):
+    """The ID pass's `ActorBoxes` of a frame rendered at `rendered`, in the pixels of the
+    frame resampled to `size`."""
+    import dataclasses
+
+    from whydrive.sensors.degrade import scale_boxes
+
+    area = size[0] * size[1] / (rendered[0] * rendered[1])
+    return dataclasses.replace(boxes, box=scale_boxes(boxes.box, rendered, size),
+                               box_px=np.rint(boxes.box_px * area).astype(boxes.box_px.dtype),
+                               visible_px=np.rint(boxes.visible_px * area).astype(
+                                   boxes.visible_px.dtype))
 
 
 def actor_rows(boxes, info: dict, colours) -> list[dict]:

@@ -78,12 +78,25 @@ class Appearance:
     prop_density: float = 1.0
     """Density of extra scenery (trees and bushes in the blocks and a tree line around the
     town). The town's own props are always drawn: the env collides the car against them."""
+    shadows: bool = False
+    """The props' sun shadows on the ground (`whydrive.sensors.shadows`) and the actors'
+    (`whydrive.sensors.actors`). Off by default: the looks the committed models were
+    trained on had none."""
     mirror_x: bool = False
     # -- the camera's mount, where a look fixes it (None: the Camera's own arguments)
     camera_height_m: float | None = None
     camera_pitch_deg: float | None = None
     """Up positive: a camera pitched down to the road reads as negative."""
     camera_fov_deg: float | None = None
+    # -- what the sensor and its storage do to a frame (`whydrive.sensors.degrade`; the
+    # recorder applies them, the camera itself draws the scene as it is)
+    render_size: tuple[int, int] | None = None
+    """(width, height) the camera renders at before the frame is resampled to the drive's
+    size (CARLA's 1038x780 frames); None: the drive's size."""
+    jpeg_quality: int | None = None
+    """The frame passes through a JPEG of this quality (CARLA's compressed frames)."""
+    motion_blur: float = 0.0
+    """Weight of the frame seen from the previous tick's pose blended into each frame."""
 
     def __post_init__(self) -> None:
         if not -10.0 <= self.sun_elevation_deg <= 90.0:
@@ -102,6 +115,17 @@ class Appearance:
             if v is not None and not low <= v <= high:
                 raise ValueError(f"appearance {self.name!r}: {field} {v} is outside "
                                  f"[{low}, {high}]")
+        if self.render_size is not None and (
+                len(self.render_size) != 2 or not all(16 <= int(v) <= 4096
+                                                      for v in self.render_size)):
+            raise ValueError(f"appearance {self.name!r}: render_size {self.render_size!r} "
+                             f"must be (width, height), each 16 to 4096 pixels")
+        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"appearance {self.name!r}: jpeg_quality {self.jpeg_quality} is "
+                             f"outside [1, 100]")
+        if not 0.0 <= self.motion_blur <= 0.5:
+            raise ValueError(f"appearance {self.name!r}: motion_blur {self.motion_blur} is "
+                             f"outside [0, 0.5]")
 
     @property
     def centre_line(self) -> RGB:
@@ -177,8 +201,10 @@ class Appearance:
     def wide(cls, seed: int) -> Appearance:
         """`random(seed)`'s look spread wider, over CARLA's towns and beyond: asphalt from
         dark to light concrete, the centre line yellow or white, edge lines or none, a pale
-        hazy sky now and then, and the camera's mount drawn too (1.2-2.4 m up, pitched -12
-        to +2 degrees, 70-110 degrees of field of view). Same seed, same look; `random`'s
+        hazy sky now and then, shadows three times in four, the camera's mount drawn too
+        (1.2-2.4 m up, pitched -12 to +2 degrees, 70-110 degrees of field of view), and what
+        the sensor does: rendered at 1038x780 half the time, a JPEG of quality 30-95 six
+        times in ten, motion blur three in ten. Same seed, same look; `random`'s
         own draws are untouched (this one draws from its own stream on top)."""
         base = cls.random(seed)
         rng = np.random.default_rng([seed, 18])
@@ -201,7 +227,12 @@ class Appearance:
                        centre_line_color=centre, edge_lines=bool(rng.uniform() < 0.5),
                        camera_height_m=round(float(rng.uniform(1.2, 2.4)), 3),
                        camera_pitch_deg=round(float(rng.uniform(-12.0, 2.0)), 2),
-                       camera_fov_deg=round(float(rng.uniform(70.0, 110.0)), 1), **extra)
+                       camera_fov_deg=round(float(rng.uniform(70.0, 110.0)), 1),
+                       shadows=bool(rng.uniform() < 0.75),
+                       render_size=(1038, 780) if rng.uniform() < 0.5 else None,
+                       jpeg_quality=int(rng.integers(30, 96)) if rng.uniform() < 0.6 else None,
+                       motion_blur=round(float(rng.uniform(0.15, 0.45)), 3)
+                       if rng.uniform() < 0.3 else 0.0, **extra)
 
 
 _EXPOSURE_TARGET = 0.95
@@ -291,7 +322,8 @@ def _make_presets() -> dict[str, Appearance]:
                     **pale_sky, road_color=(0.58, 0.58, 0.56), marking_color=(0.86, 0.86, 0.84),
                     centre_line_color=(0.80, 0.64, 0.16), edge_lines=False,
                     sidewalk_color=(0.60, 0.59, 0.56), curb_color=(0.66, 0.65, 0.62),
-                    texture_noise=0.6, camera_height_m=1.3, camera_pitch_deg=-12.0)
+                    texture_noise=0.6, camera_height_m=1.3, camera_pitch_deg=-12.0,
+                    shadows=True)
     return {p.name: p for p in (noon, morning, evening, overcast, foggy, carla)}
 
 

@@ -37,6 +37,7 @@ import moderngl
 import numpy as np
 
 from whydrive.sensors import actors as actor_draw
+from whydrive.sensors.actor_shadows import ActorShadows
 from whydrive.sensors.appearance import Appearance
 from whydrive.sensors.id_pass import ActorBoxes, IdPass, empty_boxes
 from whydrive.sensors.scene import SceneMesh, build_scene
@@ -201,6 +202,7 @@ class Camera:
         self._ctx: moderngl.Context | None = None
         self._actors: actor_draw.ActorDrawer | None = None
         self._id_pass: IdPass | None = None
+        self._actor_shadows: ActorShadows | None = None
         self._open_gl()
         self.triangles_drawn = 0
         """Triangles in the chunks drawn for the last frame (after culling)."""
@@ -371,6 +373,10 @@ class Camera:
             self._u_eye.value = tuple(eye)
             self._vao.render_indirect(self._indirect, moderngl.TRIANGLES, count=len(vis))
         ctx.disable(moderngl.CULL_FACE)
+        if placed is not None and len(placed) and self.appearance.shadows:
+            if self._actor_shadows is None:
+                self._actor_shadows = ActorShadows(ctx, self.appearance, FADE_M)
+            self._actor_shadows.draw(mvp, eye, placed)
         ctx.depth_mask = False  # the sky is tested against the town, but writes no depth
         sky = np.flatnonzero(boxes_in_frustum(vp_rot, self.sky.sector_min, self.sky.sector_max))
         sun_in_view = len(sky) and sky[-1] == len(self.sky.sector_first) - 1
@@ -404,10 +410,10 @@ class Camera:
         """Release the GL context and everything on it."""
         if self._ctx is not None:
             with self._ctx:
-                for part in (self._actors, self._id_pass):
+                for part in (self._actors, self._id_pass, self._actor_shadows):
                     if part is not None:
                         part.release()
-            self._actors = self._id_pass = None
+            self._actors = self._id_pass = self._actor_shadows = None
             self._ctx.release()
             self._ctx = None
 

@@ -56,14 +56,48 @@ class SceneMesh:
         return len(self.indices) // 3
 
 
-def sun_light(app: Appearance, normals: np.ndarray) -> np.ndarray:
+def sun_light(app: Appearance, normals: np.ndarray, direct: bool = True) -> np.ndarray:
     """Light (n, 3) falling on surfaces with these unit normals: direct sun (Lambert) plus
-    a sky/ground hemisphere ambient."""
-    sun = np.asarray(app.sun_direction)
-    diffuse = np.maximum(normals @ sun, 0.0)[:, None]
+    a sky/ground hemisphere ambient; without `direct`, in shadow, the ambient alone."""
     up = (0.5 + 0.5 * normals[:, 2])[:, None]
     ground, sky = np.asarray(app.ground_light), np.asarray(app.sky_light)
-    return diffuse * np.asarray(app.sun_color) + ground + (sky - ground) * up
+    ambient = ground + (sky - ground) * up
+    if not direct:
+        return ambient
+    diffuse = np.maximum(normals @ np.asarray(app.sun_direction), 0.0)[:, None]
+    return diffuse * np.asarray(app.sun_color) + ambient
+
+
+def _with_shadows(app: Appearance, p: np.ndarray, nrm: np.ndarray, albedo: np.ndarray,
+                  emit: np.ndarray, tris: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The wound mesh with the props' shadows on the ground added as shaded copies
+    (`whydrive.sensors.shadows`); also returns which vertices are in shadow."""
+    from whydrive.sensors.shadows import shadow_copies
+
+    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+    face = np.cross(b - a, c - a)
+    face_z = face[:, 2] / np.linalg.norm(face, axis=1)
+    prio, rank = key % 8, key // 8
+    lit = ~emit[tris].any(axis=1)
+    ground = (prio != PRIO_PROP) & (face_z > 0.99) & lit
+    occluder = (prio == PRIO_PROP) & (rank >= _LOD_RANK[BOTH]) & lit
+    pos, src, w = shadow_copies(p, tris, ground, occluder, np.asarray(app.sun_direction))
+    n_new = len(pos)
+    shaded = np.zeros(len(p) + n_new, dtype=bool)
+    if not n_new:
+        return p, nrm, albedo, emit, tris, key, shaded
+    shaded[len(p):] = True
+    new_albedo = (w[:, :, None] * albedo[tris[src]]).sum(axis=1)
+    new_tris = len(p) + np.arange(n_new).reshape(-1, 3)
+    # Wound upwards like the ground under them; drawn before it (PRIO_PROP), which the
+    # depth test then rejects where the copy covers it.
+    q = pos[new_tris - len(p)]
+    up = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])[:, 2] < 0
+    new_tris[up] = new_tris[up][:, [0, 2, 1]]
+    new_key = (key[src[::3]] // 8 * 8 + PRIO_PROP).astype(key.dtype)
+    return (np.concatenate([p, pos]), np.concatenate([nrm, np.tile([0.0, 0.0, 1.0], (n_new, 1))]),
+            np.concatenate([albedo, new_albedo]), np.concatenate([emit, np.zeros(n_new, bool)]),
+            np.concatenate([tris, new_tris]), np.concatenate([key, new_key]), shaded)
 
 
 class MeshBuilder:
@@ -134,9 +168,17 @@ class MeshBuilder:
 
     def build(self, app: Appearance, chunk_m: float = CHUNK_M) -> SceneMesh:
         p, nrm, albedo, emit, tris, key = self._wound()
-        col = np.where(emit[:, None], albedo, albedo * sun_light(app, nrm))
+        shaded = np.zeros(len(p), dtype=bool)
+        if app.shadows:
+            p, nrm, albedo, emit, tris, key, shaded = _with_shadows(
+                app, p, nrm, albedo, emit, tris, key)
+        light = sun_light(app, nrm)
+        # In shadow: the sky's light alone (sun_light without its Lambert term).
+        light[shaded] = sun_light(app, nrm[shaded], direct=False)
+        col = np.where(emit[:, None], albedo, albedo * light)
         centroid = p[tris].mean(axis=1)[:, :2]
-        anchor = np.concatenate(self._anchor)[tris[:, 0]]
+        anchor = np.concatenate(self._anchor)
+        anchor = np.concatenate([anchor, np.full((len(p) - len(anchor), 2), np.nan)])[tris[:, 0]]
         centroid = np.where(np.isnan(anchor), centroid, anchor)
         cx = np.floor(centroid[:, 0] / chunk_m).astype(np.int64)
         cy = np.floor(centroid[:, 1] / chunk_m).astype(np.int64)

@@ -121,3 +121,34 @@ def test_demonstrations_fit_the_actor_and_survive_resume(tmp_path):
     assert len(read_episodes(out)) == 2
     with pytest.raises(ValueError, match="need demonstrations"):
         AgentConfig(bc_steps=10)
+
+
+def test_dagger_labels_the_agents_own_states_with_the_experts_actions(tmp_path):
+    import dataclasses
+
+    from whydrive.agent.expert import ExpertDriver
+    from whydrive.agent.train import read_episodes
+
+    out = tmp_path / "dagger-run"
+    cfg = AgentConfig(traffic="busy", episodes=1, demo_steps=300, bc_steps=100,
+                      critic_warmup_steps=10, bc_alpha=2.5, dagger=True, route_max_m=300.0)
+    train_agent(cfg, out, progress=False)
+    steps = read_episodes(out)[0]["length"]
+    demos = np.load(out / "demonstrations.npz")
+    # The expert's 300 steps, then one pair per step the agent drove.
+    assert len(demos["observations"]) == 300 + steps
+    # Each added pair is the expert's action on that observation (its first step from a
+    # fresh expert: no state carried over yet).
+    env_cfg = cfg.env_config()
+    divisors = ObservationScaling.for_env(env_cfg).divisors()
+    expert = ExpertDriver(env_cfg)
+    first = demos["observations"][300]
+    assert np.allclose(expert.act(first * divisors), demos["actions"][300], atol=1e-6)
+    # The agent's own states differ from the expert's demonstration states.
+    assert not np.allclose(demos["observations"][300:300 + steps][-1],
+                           demos["observations"][:300][-1])
+    train_agent(dataclasses.replace(cfg, episodes=2), out, resume=True, progress=False)
+    steps2 = read_episodes(out)[1]["length"]
+    assert len(np.load(out / "demonstrations.npz")["observations"]) == 300 + steps + steps2
+    with pytest.raises(ValueError, match="needs bc_alpha"):
+        AgentConfig(demo_steps=10, dagger=True)

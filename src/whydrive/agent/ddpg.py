@@ -9,7 +9,9 @@ network and overrides `_update_learning_rate` to give each optimizer its own; ev
 
 With demonstrations (`set_demonstrations`) the actor's loss gains a behaviour-cloning term,
 TD3+BC's (Fujimoto and Gu 2021): -alpha Q(s, mu(s)) / mean|Q| on the replay batch plus the
-squared error of mu on a batch of the demonstrations, alpha 2.5. Without it, an actor fitted
+squared error of mu on a batch of the demonstrations, alpha 2.5. The demonstrations may
+grow while the agent learns (`add_demonstration`: DAgger, Ross et al. 2011, the expert's
+action on each state the agent reaches). Without it, an actor fitted
 to the expert and then updated by a critic that has seen little but the expert's actions
 drifts to actions the critic overrates and forgets how to drive within a few hundred steps
 (measured in traffic: episodes ended after 9 steps from the first update on).
@@ -30,6 +32,38 @@ ACTOR_LR = 1e-4
 """Actor learning rate (paper Table II)."""
 CRITIC_LR = 1e-3
 """Critic learning rate (paper Table II)."""
+
+
+class Demonstrations:
+    """(Scaled) observations and the expert's actions there, for the BC term; grows as
+    DAgger adds the states the agent reaches (`add`), by doubling its arrays."""
+
+    def __init__(self, observations: np.ndarray, actions: np.ndarray) -> None:
+        if len(observations) != len(actions) or not len(observations):
+            raise ValueError(f"demonstrations need as many actions as observations, and some: "
+                             f"got {len(observations)} and {len(actions)}")
+        self._obs = th.as_tensor(np.asarray(observations, dtype=np.float32)).clone()
+        self._act = th.as_tensor(np.asarray(actions, dtype=np.float32)).clone()
+        self.n = len(observations)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def add(self, observation: np.ndarray, action: np.ndarray) -> None:
+        if self.n == len(self._obs):
+            self._obs = th.cat([self._obs, th.empty_like(self._obs)])
+            self._act = th.cat([self._act, th.empty_like(self._act)])
+        self._obs[self.n] = th.as_tensor(observation)
+        self._act[self.n] = th.as_tensor(action)
+        self.n += 1
+
+    def sample(self, batch: int, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
+        idx = th.as_tensor(rng.integers(self.n, size=batch))
+        return self._obs[idx], self._act[idx]
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(observations, actions) as numpy arrays, for saving."""
+        return self._obs[: self.n].numpy(), self._act[: self.n].numpy()
 
 
 class TwoRateDDPG(DDPG):
@@ -57,17 +91,22 @@ class TwoRateDDPG(DDPG):
         if _init_setup_model:
             self._setup_model()
 
-    demo_observations: th.Tensor | None = None
-    demo_actions: th.Tensor | None = None
+    demos: Demonstrations | None = None
     bc_alpha: float = 2.5
 
     def set_demonstrations(self, observations: np.ndarray, actions: np.ndarray,
                            alpha: float = 2.5, seed: int = 0) -> None:
         """Keep the actor near these (scaled) observations' actions while it learns."""
-        self.demo_observations = th.as_tensor(observations, dtype=th.float32)
-        self.demo_actions = th.as_tensor(actions, dtype=th.float32)
+        self.demos = Demonstrations(observations, actions)
         self.bc_alpha = alpha
         self._demo_rng = np.random.default_rng(seed)
+
+    def add_demonstration(self, observation: np.ndarray, action: np.ndarray) -> None:
+        """One more (scaled observation, expert action) pair for the BC term (DAgger's
+        relabelling of the states the agent itself reaches)."""
+        if self.demos is None:
+            raise RuntimeError("add_demonstration needs set_demonstrations first")
+        self.demos.add(observation, action)
 
     def critic_step(self, d) -> float:
         """One gradient step of the critic towards DDPG's TD target on replay batch `d`
@@ -84,7 +123,7 @@ class TwoRateDDPG(DDPG):
         return float(loss.detach())
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        if self.demo_observations is None:
+        if self.demos is None:
             return super().train(gradient_steps, batch_size)
         # SB3's TD3.train for DDPG (one critic, no target policy noise, no policy delay),
         # with the actor's loss of TD3+BC.
@@ -95,9 +134,8 @@ class TwoRateDDPG(DDPG):
             d = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             self.critic_step(d)
             q = self.critic.q1_forward(d.observations, self.actor(d.observations))
-            idx = th.as_tensor(self._demo_rng.integers(len(self.demo_observations),
-                                                       size=batch_size))
-            bc = F.mse_loss(self.actor(self.demo_observations[idx]), self.demo_actions[idx])
+            demo_obs, demo_act = self.demos.sample(batch_size, self._demo_rng)
+            bc = F.mse_loss(self.actor(demo_obs), demo_act)
             actor_loss = -self.bc_alpha * q.mean() / q.abs().mean().detach() + bc
             self.actor.optimizer.zero_grad()
             actor_loss.backward()

@@ -170,6 +170,11 @@ class AgentConfig:
     """Gradient steps of the critic alone on the demonstrations before training (its
     targets follow at tau 0.05), so that the first actor updates follow a critic that has
     seen what the expert's driving earns. Not the paper's."""
+    dagger: bool = False
+    """With demonstrations and bc_alpha: the expert rides along in every training episode,
+    and its action on each state the agent reaches joins the demonstrations the BC term
+    samples (DAgger, Ross et al. 2011): the BC term then covers the states the agent's own
+    mistakes lead to, which the expert's drives never visit. Not the paper's."""
     init_from: str | None = None
     """An agent directory to start from (e.g. models/agent-town01, trained without traffic):
     its weights for the paper's state are copied, those of the new hazard inputs start at 0,
@@ -183,6 +188,9 @@ class AgentConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"AgentConfig.{name} must be a whole number >= 0, got {v!r}")
+        if self.dagger and not self.bc_alpha:
+            raise ValueError("AgentConfig.dagger adds to the demonstrations of the BC term: it "
+                             "needs bc_alpha > 0")
         if (self.bc_steps or self.critic_warmup_steps) and not self.demo_steps:
             raise ValueError("AgentConfig.bc_steps and critic_warmup_steps need demonstrations "
                              "(demo_steps > 0)")
@@ -368,6 +376,14 @@ def _generator(state: dict) -> np.random.Generator:
     return np.random.Generator(bit)
 
 
+def _save_demos(out_dir: Path, observations: np.ndarray, actions: np.ndarray) -> None:
+    # Uncompressed: DAgger's demonstrations grow to hundreds of MB, and are saved at every
+    # checkpoint.
+    tmp = out_dir / "demonstrations.tmp.npz"
+    np.savez(tmp, observations=observations, actions=actions)
+    _replace(tmp, out_dir / DEMOS)
+
+
 def _save_checkpoint(out_dir: Path, model: TwoRateDDPG, config: AgentConfig,
                      progress: _Progress, explore_rng: np.random.Generator, status: str) -> None:
     tmp = out_dir / "model.tmp.zip"
@@ -389,6 +405,8 @@ def _save_checkpoint(out_dir: Path, model: TwoRateDDPG, config: AgentConfig,
         "numpy_global_rng": np.random.get_state(),
         "torch_rng": th.get_rng_state().numpy(),
     }
+    if config.dagger and model.demos is not None:
+        _save_demos(out_dir, *model.demos.arrays())
     tmp = out_dir / (TRAIN_STATE + ".tmp")
     with tmp.open("wb") as fh:
         pickle.dump(state, fh)
@@ -619,13 +637,19 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
                 np.random.default_rng(np.random.SeedSequence([config.seed, 2])))
             if config.bc_alpha > 0:
                 model.set_demonstrations(demo_obs, demo_act, config.bc_alpha, config.seed)
-                np.savez_compressed(out_dir / DEMOS, observations=demo_obs, actions=demo_act)
+                _save_demos(out_dir, demo_obs, demo_act)
             # Set-up time counts as training time.
             prog.wall_s = time.perf_counter() - t_demo
         prog.episode_start_rng = copy.deepcopy(base_env.np_random.bit_generator.state)
         _start_csv(out_dir / EPISODES_CSV, config, keep_rows=0)
     model.set_logger(configure(None, [""]))
     actor, buffer = model.actor, model.replay_buffer
+    expert = divisors = None
+    if config.dagger:
+        from whydrive.agent.expert import ExpertDriver
+
+        expert = ExpertDriver(base_env.config)
+        divisors = ObservationScaling.for_env(base_env.config).divisors()
     sigma, starts = config.noise_sigma, config.learning_starts
     recent: list[bool] = [r["outcome"] == "goal" for r in read_episodes(out_dir)][-20:]
 
@@ -637,8 +661,12 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
     try:
         while prog.episodes_done < config.episodes:
             obs, info = env.reset()
+            if expert is not None:
+                expert.reset()
             scaled_return, steps = 0.0, 0
             while True:
+                if expert is not None:
+                    model.add_demonstration(obs, expert.act(obs * divisors))
                 if prog.env_steps < starts:
                     action = explore_rng.uniform(-1.0, 1.0, 2)
                 else:

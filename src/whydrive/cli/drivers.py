@@ -93,7 +93,12 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                                   help="exploration noise std"),
                 bc_alpha: float = typer.Option(0.0, "--bc-alpha",
                                                help="with demos: TD3+BC's actor loss "
-                                                    "(2.5), 0 for DDPG's")) -> None:
+                                                    "(2.5), 0 for DDPG's"),
+                dagger: bool = typer.Option(False, "--dagger",
+                                            help="with --bc-alpha: the expert labels every "
+                                                 "state the agent reaches (DAgger)"),
+                net_arch: str = typer.Option("64,64", "--net-arch",
+                                             help="hidden widths of actor and critic")) -> None:
     """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
     from whydrive.agent.train import (
         AGENT_JSON,
@@ -128,7 +133,12 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                     ("--critic-warmup-steps", critic_warmup_steps)):
         _at_least(flag, v, 0)
     try:
+        widths = tuple(int(w) for w in net_arch.split(","))
+    except ValueError:
+        _fail(f"--net-arch {net_arch!r}: expected widths separated by commas, e.g. 256,256")
+    try:
         config = AgentConfig(town=town, episodes=episodes, seed=seed, traffic=traffic,
+                             net_arch=widths, dagger=dagger,
                              init_from=str(init) if init else None, learning_starts=starts,
                              demo_steps=demo_steps, bc_steps=bc_steps,
                              critic_warmup_steps=critic_warmup_steps,

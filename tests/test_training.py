@@ -128,3 +128,40 @@ def test_segment_bootstrap_widens_the_interval_when_errors_share_a_segment():
     lo, hi = segment_bootstrap(together, segments)
     assert lo <= 0.75 and hi == 1.0
     assert segment_bootstrap(spread, segments) == (0.9, 0.9)
+
+
+def test_augmented_frames_are_cached_per_variant_and_drawn_alike_for_frame_and_prev(
+        tiny_dataset):
+    from whydrive.vqa.augment import Draw, augment_key, parse_key
+    from whydrive.vqa.data import FeatureCache
+    from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
+    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+
+    frame = "images/town01/c0_s0_f1.jpg"
+    key = augment_key(2, frame, "mirror:" + frame, crop=False)
+    assert parse_key(key) == (2, False, frame, "mirror:" + frame)
+    assert parse_key(frame) is None and parse_key("mirror:" + frame) is None
+    a, b = Draw.of(1, frame), Draw.of(1, frame)
+    assert a == b and Draw.of(2, frame) != a and Draw.of(1, frame, crop=False).crop == (
+        0.0, 0.0, 1.0, 1.0)
+    mcfg = config_for("strong", input_hw=(64, 96))
+    ckpt = train_vqa(tiny_dataset, "", mcfg, TrainConfig(epochs=2, members=1, seed=0,
+                                                         augment=2), progress=False, save=False)
+    assert ckpt["train_config"]["augment"] == 2
+    enc = make_runtime_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights,
+                                     mcfg.crop_top)
+    cache = FeatureCache(tiny_dataset, enc)
+    aug = [k for k in cache.keys if parse_key(k)]
+    plain = [k for k in cache.keys if not parse_key(k)]
+    # Two versions of every training frame and of its previous frame (the same draw).
+    assert len(aug) > len(plain)
+    img = cache.load(frame)
+    out = cache.load(augment_key(1, frame, frame))
+    assert out.shape == img.shape and np.abs(out.astype(int) - img.astype(int)).mean() > 2
+    # The previous frame under its question frame's draw: the same jitter and window.
+    prev = cache.load(augment_key(1, frame, "images/town01/c0_s0_f0.jpg"))
+    assert np.allclose(prev.astype(float).mean() / cache.load(
+        "images/town01/c0_s0_f0.jpg").astype(float).mean(),
+        out.astype(float).mean() / img.astype(float).mean(), rtol=0.1)
+    with pytest.raises(ValueError, match="augment"):
+        train_vqa(tiny_dataset, "", mcfg, TrainConfig(augment=-1), progress=False, save=False)

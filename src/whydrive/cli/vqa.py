@@ -74,7 +74,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               members: int = typer.Option(None, "--members", help="answer heads trained from "
                                           "successive seeds, answering with their mean "
                                           "probabilities (shared image features; default: "
-                                          "strong 3, paper 1)")) -> None:
+                                          "strong 3, paper 1)"),
+              augment: int = typer.Option(0, "--augment", help="augmented versions of each "
+                                          "training frame (colour jitter, crop, blur, JPEG), "
+                                          "one drawn per frame and epoch")) -> None:
     """Train a VQA model on a dataset split (validation: whole segments; early stopping).
     The strong model's defaults are the faithful recipe (README)."""
     _choice("--model", model, MODEL_KINDS)
@@ -83,6 +86,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         _at_least("--epochs", epochs, 1)
     if members is not None:
         _at_least("--members", members, 1)
+    _at_least("--augment", augment, 0)
     if lr is not None and not 0 < lr <= 1:
         _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
     if patience is not None:
@@ -123,7 +127,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                              train_config_for(model, data, split=split, seed=seed,
                                               epochs=epochs, members=members, lr=lr,
                                               patience=patience, image_swap=image_swap,
-                                              point_weight=point_weight))
+                                              point_weight=point_weight,
+                                              augment=augment))
         except ValueError as e:
             _fail(str(e))
     epoch = ckpt["best_epoch"]

@@ -181,7 +181,7 @@ class FeatureCache:
 
     def ensure(self, keys: list[str], batch: int = 16, progress: bool = True,
                save_every_s: float = 60.0) -> None:
-        """Compute the features of `keys` ('images/..' or 'mirror:images/..') not cached.
+        """Compute the features of `keys` (as `load` reads them) not cached.
         What is computed is saved every `save_every_s`, so an interrupted run resumes."""
         import time
 
@@ -193,11 +193,7 @@ class FeatureCache:
         last = time.monotonic()
         for i in tqdm(range(0, len(todo), batch), desc=f"features ({self.encoder.name})",
                       disable=not progress, unit="batch"):
-            frames = []
-            for k in todo[i:i + batch]:
-                img = load_rgb(self.root / k.removeprefix("mirror:"))
-                frames.append(np.ascontiguousarray(img[:, ::-1]) if k.startswith("mirror:")
-                              else img)
+            frames = [self.load(k) for k in todo[i:i + batch]]
             p, g = self.encoder.encode(frames)
             pooled.append(p.float())
             grids.append(g.half())
@@ -208,6 +204,18 @@ class FeatureCache:
                 last = time.monotonic()
         if done:
             self._add(done, pooled, grids)
+
+    def load(self, key: str) -> np.ndarray:
+        """The frame a key names: 'images/..', 'mirror:images/..' (flipped left to right),
+        or an augmented one (`whydrive.vqa.augment.augment_key`)."""
+        from whydrive.vqa.augment import Draw, parse_key
+
+        aug = parse_key(key)
+        if aug is not None:
+            variant, crop, frame, image = aug
+            return Draw.of(variant, frame, crop).apply(self.load(image))
+        img = load_rgb(self.root / key.removeprefix("mirror:"))
+        return np.ascontiguousarray(img[:, ::-1]) if key.startswith("mirror:") else img
 
     def _add(self, keys: list[str], pooled: list[torch.Tensor], grids: list[torch.Tensor]
              ) -> None:

@@ -70,6 +70,10 @@ class TrainConfig:
     their mean probabilities. They share the frozen image features, so each extra member
     costs one more training run but next to nothing per answer."""
     seed: int = 0
+    augment: int = 0
+    """Augmented versions of each training frame (`whydrive.vqa.augment`: colour jitter,
+    a crop unless the model points at boxes, blur, JPEG), each cached like a frame;
+    training draws the frame or one of them per frame and epoch. 0: none."""
     init: str | None = None
     """A checkpoint directory to start from (fine-tuning, e.g. a model trained on whydrive's
     frames then on CARLA's): member k starts from its member k (mod its count). It must be
@@ -212,6 +216,16 @@ class Example:
     category: str
     box: tuple[float, float, float, float] | None = None
     mirrored: bool = False
+
+
+def augmented(e: Example, variant: int, crop: bool) -> Example:
+    """`e` with its frame and previous frame under augmentation `variant` (0: `e`)."""
+    if variant == 0:
+        return e
+    from whydrive.vqa.augment import augment_key
+
+    return replace(e, image=augment_key(variant, e.image, e.image, crop),
+                   prev=augment_key(variant, e.image, e.prev, crop))
 
 
 def examples(items: list[Item], mirror: bool) -> list[Example]:
@@ -384,9 +398,15 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
                 rng.shuffle(chunk)
             order += chunk
         total, n = 0.0, 0
+        # One version of each frame this epoch, for all its questions.
+        version = ({f: rng.randrange(tcfg.augment + 1) for f in groups} if tcfg.augment
+                   else None)
+        crop = not batcher.cfg.grounding
         for i in range(0, len(order), tcfg.batch_size):
-            b = batcher([train_ex[k] for k in order[i:i + tcfg.batch_size]],
-                        by_frame=tcfg.group_by_frame)
+            exs = [train_ex[k] for k in order[i:i + tcfg.batch_size]]
+            if version is not None:
+                exs = [augmented(e, version[e.image], crop) for e in exs]
+            b = batcher(exs, by_frame=tcfg.group_by_frame)
             if tcfg.image_swap > 0:
                 _swap_images(b, tcfg.image_swap)
             loss = _loss(model, b, tcfg)
@@ -428,6 +448,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     learn on one thread."""
     if tcfg.members < 1:
         raise ValueError(f"members is {tcfg.members}, expected at least 1")
+    if not isinstance(tcfg.augment, int) or tcfg.augment < 0:
+        raise ValueError(f"augment is {tcfg.augment!r}, expected a whole number of 0 or more")
     return _train_vqa(Path(data), Path(out), mcfg, tcfg, progress, save)
 
 
@@ -454,6 +476,12 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     need = {e.image for e in train_ex + val_ex}
     if mcfg.reads_prev_frame:
         need |= {e.prev for e in train_ex + val_ex}
+    for v in range(1, tcfg.augment + 1):
+        for e in train_ex:
+            a = augmented(e, v, not mcfg.grounding)
+            need.add(a.image)
+            if mcfg.reads_prev_frame:
+                need.add(a.prev)
     cache.ensure(sorted(need), progress=progress)
     grid_hw = cache.grid_hw
     sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None

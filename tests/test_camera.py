@@ -254,7 +254,7 @@ def test_wide_looks_span_carla_and_keep_random_as_it_was() -> None:
     # On top of random's own draws, which stay as they were (recorded drives depend on them).
     drawn = {"name", "road_color", "centre_line_color", "edge_lines", "camera_height_m",
              "camera_pitch_deg", "camera_fov_deg", "sky_zenith", "sky_horizon", "haze_density",
-             "shadows", "render_size", "jpeg_quality", "motion_blur"}
+             "shadows", "render_size", "jpeg_quality", "motion_blur", "guard_rails"}
     for seed, look in enumerate(looks[:10]):
         base = Appearance.random(seed)
         for f in dataclasses.fields(Appearance):
@@ -270,3 +270,25 @@ def test_wide_looks_span_carla_and_keep_random_as_it_was() -> None:
         v = [getattr(lk, name) for lk in looks]
         span = high - low
         assert low <= min(v) < low + 0.2 * span and high - 0.2 * span < max(v) <= high, name
+
+
+def test_guard_rails_line_the_bends(town01: Town) -> None:
+    carla = Appearance.preset("carla-like")
+    assert carla.guard_rails and not Appearance.preset("noon").guard_rails
+    bare = dataclasses.replace(carla, guard_rails=False, shadows=False)
+    railed = dataclasses.replace(bare, guard_rails=True)
+    assert build_scene(town01, railed).n_triangles > build_scene(town01, bare).n_triangles
+    # In a bend the rail stands beside the road: a band of changed pixels at the road's
+    # side, below the horizon; on a straight nothing changes.
+    bend = pose(*first_pose(town01, into_maneuver(Maneuver.TURN_LEFT, 6.0)))
+    straight = pose(*first_pose(town01, into_maneuver(Maneuver.GO_STRAIGHT, 30.0)))
+    for p, changed in ((bend, True), (straight, False)):
+        frames = []
+        for app in (bare, railed):
+            with Camera(town01, W, H, appearance=app) as c:
+                frames.append(c.render(*p).astype(int))
+        diff = np.abs(frames[1] - frames[0]).sum(axis=2) > 30
+        if changed:
+            assert diff.sum() > 0.005 * diff.size and diff[: H // 3].sum() < 0.1 * diff.sum()
+        else:
+            assert diff.sum() < 0.002 * diff.size

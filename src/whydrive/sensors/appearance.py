@@ -78,6 +78,9 @@ class Appearance:
     prop_density: float = 1.0
     """Density of extra scenery (trees and bushes in the blocks and a tree line around the
     town). The town's own props are always drawn: the env collides the car against them."""
+    guard_rails: bool = False
+    """Steel guard rails along the bends (CARLA's towns have them)."""
+    rail_color: RGB = (0.66, 0.68, 0.70)
     shadows: bool = False
     """The props' sun shadows on the ground (`whydrive.sensors.shadows`) and the actors'
     (`whydrive.sensors.actors`). Off by default: the looks the committed models were
@@ -204,8 +207,9 @@ class Appearance:
         hazy sky now and then, shadows three times in four, the camera's mount drawn too
         (1.2-2.4 m up, pitched -12 to +2 degrees, 70-110 degrees of field of view), and what
         the sensor does: rendered at 1038x780 half the time, a JPEG of quality 30-95 six
-        times in ten, motion blur three in ten. Same seed, same look; `random`'s
-        own draws are untouched (this one draws from its own stream on top)."""
+        times in ten, motion blur three in ten; guard rails in the bends half the time.
+        Same seed, same look; `random`'s own draws are untouched (this one draws from its
+        own stream on top)."""
         base = cls.random(seed)
         rng = np.random.default_rng([seed, 18])
         road = (float(rng.uniform(0.22, 0.36)) if rng.uniform() < 0.5
@@ -232,7 +236,8 @@ class Appearance:
                        render_size=(1038, 780) if rng.uniform() < 0.5 else None,
                        jpeg_quality=int(rng.integers(30, 96)) if rng.uniform() < 0.6 else None,
                        motion_blur=round(float(rng.uniform(0.15, 0.45)), 3)
-                       if rng.uniform() < 0.3 else 0.0, **extra)
+                       if rng.uniform() < 0.3 else 0.0,
+                       guard_rails=bool(rng.uniform() < 0.5), **extra)
 
 
 _EXPOSURE_TARGET = 0.95
@@ -323,7 +328,7 @@ def _make_presets() -> dict[str, Appearance]:
                     centre_line_color=(0.80, 0.64, 0.16), edge_lines=False,
                     sidewalk_color=(0.60, 0.59, 0.56), curb_color=(0.66, 0.65, 0.62),
                     texture_noise=0.6, camera_height_m=1.3, camera_pitch_deg=-12.0,
-                    shadows=True)
+                    shadows=True, guard_rails=True)
     return {p.name: p for p in (noon, morning, evening, overcast, foggy, carla)}
 
 

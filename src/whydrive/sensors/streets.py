@@ -21,8 +21,10 @@ from whydrive.sensors.mesh import (
     NEAR,
     PRIO_GRASS,
     PRIO_MARK,
+    PRIO_PROP,
     PRIO_ROAD,
     MeshBuilder,
+    boxes,
     grid_tris,
 )
 from whydrive.sensors.noise import NoiseField
@@ -38,6 +40,9 @@ GROUND_MARGIN_M = 320.0
 """Grass reaches this far beyond the town, past the far plane, so the horizon is never bare."""
 
 _CURB_STONE_M = 0.25
+_RAIL_IN_M = 0.45  # the guard rail's face, from the curb's edge
+_RAIL_Z = (0.45, 0.8)
+_RAIL_POST_M = 2.5
 _EDGE_LINE_IN_M = 0.3  # edge line centre, inside the curb
 _LINE_W = 0.15
 _DASH_M, _GAP_M = 3.0, 5.0
@@ -184,6 +189,8 @@ def _road(b: MeshBuilder, ctx: BuildContext, road: Road) -> None:
             # (No face down to the grass at the sidewalk's outer edge: it faces away from
             # every road, so the camera never sees it.)
             _sidewalk(b, ctx, piece, s, side)
+            if app.guard_rails and not isinstance(piece, Straight):
+                _guard_rail(b, piece, s, side * (w + _RAIL_IN_M), side, app.rail_color)
             if app.edge_lines:
                 edge = side * (w - _EDGE_LINE_IN_M)
                 _flat_strip(b, piece, s, [edge - _LINE_W / 2, edge + _LINE_W / 2], MARK_Z,
@@ -195,6 +202,20 @@ def _road(b: MeshBuilder, ctx: BuildContext, road: Road) -> None:
                             [-_LINE_W / 2, _LINE_W / 2], MARK_Z, app.centre_line, PRIO_MARK)
         offset += L
     _stop_lines(b, ctx, road)
+
+
+def _guard_rail(b: MeshBuilder, piece: Piece, s: np.ndarray, lat: float, side: float,
+                col) -> None:
+    """A steel guard rail along a bend (CARLA's towns line their curves with them): a
+    band on posts, facing the road and away from it."""
+    for facing in (-side, side):
+        _wall_strip(b, piece, s, lat, _RAIL_Z[0], _RAIL_Z[1], facing, col, PRIO_PROP)
+    n = max(2, int(math.ceil(piece.length / _RAIL_POST_M)) + 1)
+    sp = np.linspace(0.0, piece.length, n)
+    xy = piece_xy(piece, sp, lat + side * 0.08)
+    yaw = np.array([piece.heading_at(float(v)) for v in sp])
+    boxes(b, xy[:, 0], xy[:, 1], yaw, 0.1, 0.1, SIDEWALK_Z, _RAIL_Z[1] - 0.05,
+          np.asarray(col) * 0.8, lod=NEAR)
 
 
 def _sidewalk(b: MeshBuilder, ctx: BuildContext, piece: Piece, s: np.ndarray, side: float) -> None:

@@ -162,7 +162,8 @@ class StrongVQA(nn.Module):
         pointer's scores over grid cells (the first glimpse's, before its softmax), `box`
         (B, P, 4): each cell's box of the object (dx, dy of its centre from the cell's
         centre, log width, log height; grid cells), `objectness` (B,): the logit that the
-        answer is about an object in the frame."""
+        answer is about an object in the frame. With the image also `attention` (B, G, P):
+        each glimpse's weights over the grid cells, where the answer looked."""
         qv = batch["qvec"] if self.cfg.use_question else \
             self.null_question.expand(batch["qvec"].shape[0], -1)
         q = self.q_proj(qv)
@@ -179,6 +180,7 @@ class StrongVQA(nn.Module):
                 cells, layout = cells[idx], layout[idx]
                 motion = motion[idx] if motion is not None else None
             attended, scores, h = self.attention.attend(cells, q)
+            out["attention"] = torch.softmax(scores, dim=2)
             parts = [layout, attended] + ([motion] if motion is not None else [])
             v = self.v_proj(torch.cat(parts, dim=1))
             if self.cfg.grounding:

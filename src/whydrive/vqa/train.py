@@ -94,11 +94,14 @@ class Ensemble(nn.Module):
         return torch.log(p.clamp_min(1e-12))
 
     def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
-        """The members' mean: answer probabilities (as `forward`), pointer heat maps (the
-        log of the mean of their softmaxes), boxes and objectness logits (means)."""
+        """The members' mean: answer probabilities (as `forward`), attention weights,
+        pointer heat maps (the log of the mean of their softmaxes), boxes and objectness
+        logits (means)."""
         outs = [m.outputs(batch) for m in self.members]
         p = torch.stack([torch.softmax(o["logits"], dim=1) for o in outs]).mean(0)
         res = {"logits": torch.log(p.clamp_min(1e-12))}
+        if "attention" in outs[0]:
+            res["attention"] = torch.stack([o["attention"] for o in outs]).mean(0)
         if "ground" in outs[0]:
             heat = torch.stack([torch.softmax(o["ground"], dim=1) for o in outs]).mean(0)
             res["ground"] = torch.log(heat.clamp_min(1e-12))

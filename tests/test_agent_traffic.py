@@ -152,3 +152,29 @@ def test_dagger_labels_the_agents_own_states_with_the_experts_actions(tmp_path):
     assert len(np.load(out / "demonstrations.npz")["observations"]) == 300 + steps + steps2
     with pytest.raises(ValueError, match="needs bc_alpha"):
         AgentConfig(demo_steps=10, dagger=True)
+    # The polish after the last episode: the actor refit to every labelled state, so its
+    # weighted error on them drops; the target actor is the actor.
+    import torch as th
+
+    from whydrive.agent.ddpg import TwoRateDDPG
+    from whydrive.agent.train import weighted_bc_loss
+
+    def fit_error() -> float:
+        m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
+        d = np.load(out / "demonstrations.npz")
+        with th.no_grad():
+            return float(weighted_bc_loss(m.actor(th.as_tensor(d["observations"])),
+                                          th.as_tensor(d["actions"])))
+
+    before = fit_error()
+    train_agent(dataclasses.replace(cfg, episodes=2, polish_steps=300), out, resume=True,
+                progress=False)
+    assert len(read_episodes(out)) == 2  # no episode driven, only the polish
+    assert fit_error() < 0.7 * before
+    m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
+    for a, b in zip(m.actor.parameters(), m.actor_target.parameters(), strict=True):
+        assert th.equal(a, b)
+    err = th.tensor([[0.0, 0.5]])
+    assert weighted_bc_loss(err, th.zeros(1, 2)).item() == pytest.approx(0.25 * 6 / 2)
+    with pytest.raises(ValueError, match="polish_steps"):
+        AgentConfig(polish_steps=5)

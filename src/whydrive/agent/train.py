@@ -175,6 +175,13 @@ class AgentConfig:
     and its action on each state the agent reaches joins the demonstrations the BC term
     samples (DAgger, Ross et al. 2011): the BC term then covers the states the agent's own
     mistakes lead to, which the expert's drives never visit. Not the paper's."""
+    polish_steps: int = 0
+    """After the last episode: gradient steps (batch 256, Adam 3e-4) fitting the actor to
+    the demonstrations (with `dagger`, every state the agent reached, labelled by the
+    expert), each sample's squared error weighted by 1 + 10 |error| so that the rare states
+    it gets most wrong (braking late behind a queue) count. Measured in busy traffic: the
+    TD3+BC actor after 200 episodes 86% of 50 town02 routes, refit so 96% (see the README).
+    Counted in the training time. Not the paper's."""
     init_from: str | None = None
     """An agent directory to start from (e.g. models/agent-town01, trained without traffic):
     its weights for the paper's state are copied, those of the new hazard inputs start at 0,
@@ -191,6 +198,10 @@ class AgentConfig:
         if self.dagger and not self.bc_alpha:
             raise ValueError("AgentConfig.dagger adds to the demonstrations of the BC term: it "
                              "needs bc_alpha > 0")
+        if not isinstance(self.polish_steps, int) or self.polish_steps < 0 or (
+                self.polish_steps and not self.demo_steps):
+            raise ValueError("AgentConfig.polish_steps must be a whole number >= 0 and needs "
+                             "demonstrations (demo_steps > 0)")
         if (self.bc_steps or self.critic_warmup_steps) and not self.demo_steps:
             raise ValueError("AgentConfig.bc_steps and critic_warmup_steps need demonstrations "
                              "(demo_steps > 0)")
@@ -415,8 +426,9 @@ def _save_checkpoint(out_dir: Path, model: TwoRateDDPG, config: AgentConfig,
     _write_text(out_dir / AGENT_JSON, json.dumps(_agent_json(config, progress, status), indent=2))
 
 
-RESUME_MAY_CHANGE = ("episodes", "checkpoint_every", "torch_threads")
-"""AgentConfig fields a resumed run may change: none of them changes what is learned."""
+RESUME_MAY_CHANGE = ("episodes", "checkpoint_every", "torch_threads", "polish_steps")
+"""AgentConfig fields a resumed run may change: none of them changes what is learned in the
+episodes already driven (the polish comes after the last one)."""
 
 
 def _check_resume_config(stored: AgentConfig, config: AgentConfig, where: Path) -> None:
@@ -544,6 +556,29 @@ def pretrain_on_demonstrations(model: TwoRateDDPG, observations: np.ndarray,
     if critic_steps:
         model.critic_target.load_state_dict(model.critic.state_dict())
     return out
+
+
+def weighted_bc_loss(pred: th.Tensor, target: th.Tensor, weight: float = 10.0) -> th.Tensor:
+    """Squared error, each sample's weighted by 1 + `weight` |error| (not differentiated
+    through): the samples the actor gets most wrong count most."""
+    err = pred - target
+    return (err ** 2 * (1.0 + weight * err.abs().detach())).mean()
+
+
+def polish_actor(model: TwoRateDDPG, steps: int, rng: np.random.Generator,
+                 batch: int = 256, lr: float = 3e-4) -> float:
+    """Fit the actor to the model's demonstrations (`AgentConfig.polish_steps`); the
+    target actor is set to it. Returns the last loss."""
+    opt = th.optim.Adam(model.actor.parameters(), lr=lr)
+    loss = th.zeros(())
+    for _ in range(steps):
+        obs, act = model.demos.sample(batch, rng)
+        loss = weighted_bc_loss(model.actor(obs), act)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.actor_target.load_state_dict(model.actor.state_dict())
+    return float(loss.detach())
 
 
 def train_agent(config: AgentConfig, out_dir: str | Path, resume: bool = False,
@@ -718,6 +753,10 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
         raise TrainingInterrupted(out_dir, prog.episodes_done) from None
     csv_fh.close()
     bar.close()
+    if config.polish_steps and model.demos is not None:
+        polish_actor(model, config.polish_steps,
+                     np.random.default_rng(np.random.SeedSequence([config.seed, 3,
+                                                                   prog.episodes_done])))
     prog.wall_s = time.perf_counter() - t0
     _save_checkpoint(out_dir, model, config, prog, explore_rng, "complete")
     return out_dir

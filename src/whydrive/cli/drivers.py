@@ -98,7 +98,10 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                             help="with --bc-alpha: the expert labels every "
                                                  "state the agent reaches (DAgger)"),
                 net_arch: str = typer.Option("64,64", "--net-arch",
-                                             help="hidden widths of actor and critic")) -> None:
+                                             help="hidden widths of actor and critic"),
+                polish_steps: int = typer.Option(0, "--polish-steps",
+                                                 help="after the last episode: actor steps "
+                                                      "refitting the demonstrations")) -> None:
     """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
     from whydrive.agent.train import (
         AGENT_JSON,
@@ -130,6 +133,7 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         0 if init or demo_steps else 1000)
     _at_least("--learning-starts", starts, 0)
     for flag, v in (("--demo-steps", demo_steps), ("--bc-steps", bc_steps),
+                    ("--polish-steps", polish_steps),
                     ("--critic-warmup-steps", critic_warmup_steps)):
         _at_least(flag, v, 0)
     try:
@@ -138,7 +142,7 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         _fail(f"--net-arch {net_arch!r}: expected widths separated by commas, e.g. 256,256")
     try:
         config = AgentConfig(town=town, episodes=episodes, seed=seed, traffic=traffic,
-                             net_arch=widths, dagger=dagger,
+                             net_arch=widths, dagger=dagger, polish_steps=polish_steps,
                              init_from=str(init) if init else None, learning_starts=starts,
                              demo_steps=demo_steps, bc_steps=bc_steps,
                              critic_warmup_steps=critic_warmup_steps,

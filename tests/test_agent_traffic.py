@@ -172,6 +172,7 @@ def test_dagger_labels_the_agents_own_states_with_the_experts_actions(tmp_path):
     assert len(read_episodes(out)) == 2  # no episode driven, only the polish
     assert fit_error() < 0.7 * before
     m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
+    assert m.demos is None  # the demonstrations live in their own file, not in the model
     for a, b in zip(m.actor.parameters(), m.actor_target.parameters(), strict=True):
         assert th.equal(a, b)
     err = th.tensor([[0.0, 0.5]])

@@ -143,6 +143,11 @@ class TwoRateDDPG(DDPG):
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
 
+    def _excluded_save_params(self) -> list[str]:
+        # The demonstrations live in their own file (the run's demonstrations.npz; DAgger's
+        # grow to hundreds of MB): a saved model is its networks and optimizers.
+        return [*super()._excluded_save_params(), "demos", "_demo_rng"]
+
     def _setup_model(self) -> None:
         super()._setup_model()
         self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)

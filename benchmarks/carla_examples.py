@@ -24,17 +24,14 @@ from whydrive.vqa.data import read_split
 from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.explainer import Explainer
 
-SHORT = {"go_straight": "straight", "turn_left": "left", "turn_right": "right",
-         "turn_left_at_junction": "left at junction", "turn_right_at_junction":
-         "right at junction"}
-
 
 def _short(answer: str) -> str:
-    for k, v in SHORT.items():
-        if k.replace("_", " ") in answer.lower().replace("turning", "turn").replace(
-                "going", "go").replace("t-junction", "junction"):
-            return v
-    return answer[:40]
+    """The maneuver an answer names, in two or three words."""
+    a = answer.lower().split(" because")[0]  # the reason names the other side too
+    side = "left" if " left" in a else "right" if " right" in a else ""
+    if not side:
+        return "straight" if "straight" in a else answer[:40]
+    return f"{side} at junction" if "junction" in a else side
 
 
 def overlay(frame: np.ndarray, attention: np.ndarray, grid_hw: tuple[int, int],

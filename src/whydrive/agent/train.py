@@ -199,9 +199,9 @@ class AgentConfig:
             raise ValueError("AgentConfig.dagger adds to the demonstrations of the BC term: it "
                              "needs bc_alpha > 0")
         if not isinstance(self.polish_steps, int) or self.polish_steps < 0 or (
-                self.polish_steps and not self.demo_steps):
+                self.polish_steps and not self.bc_alpha):
             raise ValueError("AgentConfig.polish_steps must be a whole number >= 0 and needs "
-                             "demonstrations (demo_steps > 0)")
+                             "the demonstrations of the BC term (bc_alpha > 0)")
         if (self.bc_steps or self.critic_warmup_steps) and not self.demo_steps:
             raise ValueError("AgentConfig.bc_steps and critic_warmup_steps need demonstrations "
                              "(demo_steps > 0)")
@@ -753,7 +753,7 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
         raise TrainingInterrupted(out_dir, prog.episodes_done) from None
     csv_fh.close()
     bar.close()
-    if config.polish_steps and model.demos is not None:
+    if config.polish_steps:
         polish_actor(model, config.polish_steps,
                      np.random.default_rng(np.random.SeedSequence([config.seed, 3,
                                                                    prog.episodes_done])))

@@ -73,7 +73,7 @@ import torch as th
 from gymnasium.utils import seeding
 from stable_baselines3.common.logger import configure
 
-from whydrive.agent.ddpg import TwoRateDDPG
+from whydrive.agent.ddpg import Demonstrations, TwoRateDDPG
 from whydrive.agent.wrappers import ObservationScale, ObservationScaling, RewardScale
 from whydrive.config import EnvConfig, from_dict, to_dict
 from whydrive.env.town_env import TownDriveEnv
@@ -539,16 +539,8 @@ def pretrain_on_demonstrations(model: TwoRateDDPG, observations: np.ndarray,
 
     out = {}
     if bc_steps:
-        opt = th.optim.Adam(model.actor.parameters(), lr=1e-3)
-        obs_t, act_t = th.as_tensor(observations), th.as_tensor(actions)
-        for _ in range(bc_steps):
-            idx = th.as_tensor(rng.integers(len(obs_t), size=batch))
-            loss = F.mse_loss(model.actor(obs_t[idx]), act_t[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        out["bc_loss"] = float(loss.detach())
-        model.actor_target.load_state_dict(model.actor.state_dict())
+        out["bc_loss"] = fit_actor(model, Demonstrations(observations, actions), bc_steps,
+                                   rng, F.mse_loss, lr=1e-3, batch=batch)
     for _ in range(critic_steps):
         d = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)
         out["critic_loss"] = model.critic_step(d)
@@ -565,15 +557,17 @@ def weighted_bc_loss(pred: th.Tensor, target: th.Tensor, weight: float = 10.0) -
     return (err ** 2 * (1.0 + weight * err.abs().detach())).mean()
 
 
-def polish_actor(model: TwoRateDDPG, steps: int, rng: np.random.Generator,
-                 batch: int = 256, lr: float = 3e-4) -> float:
-    """Fit the actor to the model's demonstrations (`AgentConfig.polish_steps`); the
-    target actor is set to it. Returns the last loss."""
+def fit_actor(model: TwoRateDDPG, demos: Demonstrations, steps: int,
+              rng: np.random.Generator, loss_fn=None, lr: float = 3e-4, batch: int = 256
+              ) -> float:
+    """Fit the actor to `demos` for `steps` Adam steps of `loss_fn` (default
+    `weighted_bc_loss`); the target actor is set to it. Returns the last loss."""
+    loss_fn = loss_fn or weighted_bc_loss
     opt = th.optim.Adam(model.actor.parameters(), lr=lr)
     loss = th.zeros(())
     for _ in range(steps):
-        obs, act = model.demos.sample(batch, rng)
-        loss = weighted_bc_loss(model.actor(obs), act)
+        obs, act = demos.sample(batch, rng)
+        loss = loss_fn(model.actor(obs), act)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -754,9 +748,9 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
     csv_fh.close()
     bar.close()
     if config.polish_steps:
-        polish_actor(model, config.polish_steps,
-                     np.random.default_rng(np.random.SeedSequence([config.seed, 3,
-                                                                   prog.episodes_done])))
+        fit_actor(model, model.demos, config.polish_steps,
+                  np.random.default_rng(np.random.SeedSequence([config.seed, 3,
+                                                                prog.episodes_done])))
     prog.wall_s = time.perf_counter() - t0
     _save_checkpoint(out_dir, model, config, prog, explore_rng, "complete")
     return out_dir

@@ -15,7 +15,7 @@ import numpy as np
 
 from whydrive.sensors.appearance import Appearance
 from whydrive.sensors.shadows import MIN_ELEVATION_DEG
-from whydrive.sensors.sky import HAZE_GLSL
+from whydrive.sensors.sky import HAZE_GLSL, HAZE_UNIFORMS, VERTEX_COLOUR_FRAGMENT
 
 LIFT_M = 0.02
 """Over the ground and its markings (0.012 m)."""
@@ -27,28 +27,14 @@ _VERTS_PER_ACTOR = 24  # a fan of 8 triangles about the centre (some of them emp
 _VERTEX = """
 #version 330
 uniform mat4 u_mvp;
-uniform vec3 u_eye;
-uniform vec3 u_sun;
-uniform vec3 u_haze;
-uniform vec3 u_glow;
-uniform float u_density;
-uniform vec2 u_fade;
 uniform vec3 u_shade;
+""" + HAZE_UNIFORMS + """
 in vec3 in_pos;
 out vec3 v_col;
 """ + HAZE_GLSL + """
 void main() {
     gl_Position = u_mvp * vec4(in_pos, 1.0);
     v_col = hazed(u_shade, in_pos);  // u_haze is white: far away the shadow fades to 1
-}
-"""
-
-_FRAGMENT = """
-#version 330
-in vec3 v_col;
-out vec4 f_color;
-void main() {
-    f_color = vec4(v_col, 1.0);
 }
 """
 
@@ -97,7 +83,7 @@ class ActorShadows:
         self.ctx = ctx
         self.sun = np.asarray(app.sun_direction)
         self.enabled = app.shadows and self.sun[2] > np.sin(np.radians(MIN_ELEVATION_DEG))
-        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=VERTEX_COLOUR_FRAGMENT)
         p = self._prog
         p["u_sun"].value = tuple(self.sun)
         p["u_haze"].value = (1.0, 1.0, 1.0)

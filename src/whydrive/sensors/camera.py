@@ -41,7 +41,7 @@ from whydrive.sensors.actor_shadows import ActorShadows
 from whydrive.sensors.appearance import Appearance
 from whydrive.sensors.id_pass import ActorBoxes, IdPass, empty_boxes
 from whydrive.sensors.scene import SceneMesh, build_scene
-from whydrive.sensors.sky import HAZE_GLSL, build_sky
+from whydrive.sensors.sky import HAZE_GLSL, HAZE_UNIFORMS, VERTEX_COLOUR_FRAGMENT, build_sky
 from whydrive.world.route import Route
 from whydrive.world.sumo_net import Crossing
 from whydrive.world.town import Town
@@ -66,12 +66,7 @@ LP_THREADS_DEFAULT = "2"
 _VERTEX = """
 #version 330
 uniform mat4 u_mvp;
-uniform vec3 u_eye;
-uniform vec3 u_sun;
-uniform vec3 u_haze;
-uniform vec3 u_glow;
-uniform float u_density;
-uniform vec2 u_fade;
+""" + HAZE_UNIFORMS + """
 in vec3 in_pos;
 in vec3 in_col;
 out vec3 v_col;
@@ -79,15 +74,6 @@ out vec3 v_col;
 void main() {
     gl_Position = u_mvp * vec4(in_pos, 1.0);
     v_col = hazed(in_col, in_pos);
-}
-"""
-
-_FRAGMENT = """
-#version 330
-in vec3 v_col;
-out vec4 f_color;
-void main() {
-    f_color = vec4(v_col, 1.0);
 }
 """
 
@@ -101,15 +87,6 @@ void main() {
     vec4 p = u_vp_rot * vec4(in_dir, 1.0);
     gl_Position = p.xyww;  // at the far depth: only where the town left the pixel empty
     v_col = in_col;
-}
-"""
-
-_SKY_FRAGMENT = """
-#version 330
-in vec3 v_col;
-out vec4 f_color;
-void main() {
-    f_color = vec4(v_col, 1.0);
 }
 """
 
@@ -223,7 +200,7 @@ class Camera:
 
     def _build_gl(self, ctx: moderngl.Context) -> None:
         app, sc = self.appearance, self.scene
-        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=VERTEX_COLOUR_FRAGMENT)
         self._vbo = ctx.buffer(sc.vertices.astype(np.float32).tobytes())
         self._ibo = ctx.buffer(sc.indices.astype(np.uint32).tobytes())
         self._vao = ctx.vertex_array(self._prog, [(self._vbo, "3f 3f", "in_pos", "in_col")],
@@ -236,7 +213,8 @@ class Camera:
         p["u_fade"].value = FADE_M
         self._u_mvp, self._u_eye = p["u_mvp"], p["u_eye"]
         self.sky = build_sky(app, self.seed)
-        self._sky_prog = ctx.program(vertex_shader=_SKY_VERTEX, fragment_shader=_SKY_FRAGMENT)
+        self._sky_prog = ctx.program(vertex_shader=_SKY_VERTEX,
+                                     fragment_shader=VERTEX_COLOUR_FRAGMENT)
         self._sky_vbo = ctx.buffer(self.sky.vertices.tobytes())
         self._sky_ibo = ctx.buffer(self.sky.indices.tobytes())
         n_sky = len(self.sky.sector_first)
@@ -326,7 +304,8 @@ class Camera:
         """The actors' program and buffers, made when a camera first draws traffic."""
         if self._actors is None:
             app = self.appearance
-            prog = ctx.program(vertex_shader=actor_draw.VERTEX, fragment_shader=_FRAGMENT)
+            prog = ctx.program(vertex_shader=actor_draw.VERTEX,
+                               fragment_shader=VERTEX_COLOUR_FRAGMENT)
             prog["u_sun"].value = app.sun_direction
             prog["u_haze"].value = app.sky_horizon
             prog["u_glow"].value = app.sun_glow

@@ -22,6 +22,25 @@ from whydrive.sensors.noise import NoiseField
 
 HAZE_SUN_POWER = 8.0
 """Sharpness of the haze's glow towards the sun; the camera's vertex shader uses the same."""
+HAZE_UNIFORMS = """
+uniform vec3 u_eye;
+uniform vec3 u_sun;
+uniform vec3 u_haze;
+uniform vec3 u_glow;
+uniform float u_density;
+uniform vec2 u_fade;
+"""
+"""The uniforms `HAZE_GLSL` reads, for a vertex shader to declare before it."""
+VERTEX_COLOUR_FRAGMENT = """
+#version 330
+in vec3 v_col;
+out vec4 f_color;
+void main() {
+    f_color = vec4(v_col, 1.0);
+}
+"""
+"""The fragment shader of everything lit per vertex: it writes its input colour."""
+
 HAZE_GLSL = """
 vec3 hazed(vec3 col, vec3 w) {
     vec3 d = w - u_eye;

@@ -180,7 +180,9 @@ class AgentConfig:
     the demonstrations (with `dagger`, every state the agent reached, labelled by the
     expert), each sample's squared error weighted by 1 + 10 |error| so that the rare states
     it gets most wrong (braking late behind a queue) count. Measured in busy traffic: the
-    TD3+BC actor after 200 episodes 86% of 50 town02 routes, refit so 96% (see the README).
+    TD3+BC actor after 200 episodes 86% of 50 town02 routes; a fresh actor fitted to the
+    final run's labels 84% with plain squared error, 94% weighted
+    (`benchmarks/agent_refit.py`).
     Counted in the training time. Not the paper's."""
     init_from: str | None = None
     """An agent directory to start from (e.g. models/agent-town01, trained without traffic):

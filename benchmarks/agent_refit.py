@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from whydrive.agent.ddpg import Demonstrations, TwoRateDDPG
 from whydrive.agent.evaluate import evaluate_driver
-from whydrive.agent.train import DEMOS, MODEL_ZIP, fit_actor, weighted_bc_loss
+from whydrive.agent.train import DEMOS, MODEL_ZIP, fit_actor, reset_actor, weighted_bc_loss
 from whydrive.agent.wrappers import ObservationScaling
 from whydrive.config import EnvConfig
 
@@ -32,17 +32,69 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=30000)
     ap.add_argument("--routes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--weight", type=float, default=10.0,
+                    help="the weighted loss's 1 + WEIGHT |error|")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--keep-actor", action="store_true",
+                    help="refit the run's own (trained) actor instead of a fresh one")
+    ap.add_argument("--cosine", action="store_true",
+                    help="anneal the learning rate to 0 (cosine) over the steps")
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="end on the moving average of the weights (decay EMA)")
+    ap.add_argument("--rounds", type=int, default=0,
+                    help="DAgger rounds after the refit: the refit actor drives "
+                         "--round-episodes town01 episodes, the expert labels them, refit on")
+    ap.add_argument("--round-episodes", type=int, default=20)
+    ap.add_argument("--round-steps", type=int, default=10000)
+    ap.add_argument("--town", default="town02")
+    ap.add_argument("--route-seed", type=int, default=0,
+                    help="route k is drawn from ROUTE_SEED + k (pick variants on other "
+                         "routes than the bar's 0-99)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     model = TwoRateDDPG.load(args.run / MODEL_ZIP, device="cpu", buffer_size=1)
-    for m in model.actor.modules():
-        if hasattr(m, "reset_parameters"):
-            m.reset_parameters()
+    if not args.keep_actor:
+        reset_actor(model, args.seed)
     d = np.load(args.run / DEMOS)
     demos = Demonstrations(d["observations"], d["actions"])
+    def weighted(pred, target):
+        return weighted_bc_loss(pred, target, args.weight)
+
     loss = fit_actor(model, demos, args.steps, np.random.default_rng(args.seed),
-                     weighted_bc_loss if args.loss == "weighted" else F.mse_loss, lr=1e-3)
+                     weighted if args.loss == "weighted" else F.mse_loss, lr=args.lr,
+                     cosine=args.cosine, ema=args.ema)
+    rounds = []
+    if args.rounds:
+        from gymnasium.utils import seeding
+
+        from whydrive.agent.expert import ExpertDriver
+        from whydrive.agent.train import agent_config_from_json, make_training_env, read_agent_json
+
+        cfg = agent_config_from_json(read_agent_json(args.run), str(args.run))
+        env = make_training_env(cfg)
+        expert = ExpertDriver(env.unwrapped.config)
+        div = ObservationScaling.for_env(env.unwrapped.config).divisors()
+        env.unwrapped.np_random, _ = seeding.np_random(10_000 + args.seed)
+        for r in range(args.rounds):
+            goals = steps = 0
+            for _ in range(args.round_episodes):
+                obs, _ = env.reset()
+                while True:
+                    demos.add(obs, expert.act(obs * div))
+                    with torch.no_grad():
+                        a = model.actor(torch.as_tensor(obs[None])).numpy()[0]
+                    obs, _, term, trunc, info = env.step(a.astype(np.float32))
+                    steps += 1
+                    if term or trunc:
+                        goals += info["outcome"] == "goal"
+                        break
+            loss = fit_actor(model, demos, args.round_steps,
+                             np.random.default_rng([args.seed, 7, r]), weighted, lr=args.lr,
+                             ema=args.ema)
+            rounds.append({"round": r, "episodes": args.round_episodes, "goals": goals,
+                           "steps": steps, "demonstrations": len(demos)})
+        env.close()
     env_cfg = EnvConfig(traffic="busy", action_repeat=3)
     divisors = ObservationScaling.for_env(env_cfg).divisors()
 
@@ -53,8 +105,12 @@ def main() -> None:
                 return model.actor(x).numpy()[0]
         return policy, lambda: None
 
-    r = evaluate_driver("town02", make_policy, args.routes, 0, env_cfg)
+    r = evaluate_driver(args.town, make_policy, args.routes, args.route_seed, env_cfg)
     print(json.dumps({"run": str(args.run), "loss": args.loss, "steps": args.steps,
+                      "weight": args.weight, "lr": args.lr,
+                      "keep_actor": args.keep_actor, "cosine": args.cosine, "ema": args.ema,
+                      "seed": args.seed, "rounds": rounds, "town": args.town,
+                      "route_seed": args.route_seed,
                       "demonstrations": len(demos), "last_loss": loss,
                       **{k: r[k] for k in ("routes", "success_rate", "collisions_by_class",
                                            "red_light_violations", "speed_limit_excess_s",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch as th
@@ -175,7 +177,61 @@ def test_dagger_labels_the_agents_own_states_with_the_experts_actions(tmp_path):
     assert m.demos is None  # the demonstrations live in their own file, not in the model
     for a, b in zip(m.actor.parameters(), m.actor_target.parameters(), strict=True):
         assert th.equal(a, b)
+    # A fresh polish forgets the actor it starts from: polished again, the same actor.
+    fresh = dataclasses.replace(cfg, episodes=2, polish_steps=200, polish_fresh=True,
+                                polish_weight=30.0, polish_lr=1e-3, polish_ema=0.99)
+    actors = []
+    for _ in range(2):
+        train_agent(fresh, out, resume=True, progress=False)
+        m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
+        actors.append([p.detach().clone() for p in m.actor.parameters()])
+    assert all(th.equal(a, b) for a, b in zip(*actors, strict=True))
+    assert fit_error() < 0.7 * before
+    # DAgger rounds on the polished actor: they drive and refit, their labels stay out of the
+    # run's demonstrations (so the polish repeats exactly), and agent.json reports them.
+    n_demos = len(np.load(out / "demonstrations.npz")["observations"])
+    rounds = dataclasses.replace(fresh, polish_rounds=2, polish_round_episodes=1,
+                                 polish_round_steps=50)
+    train_agent(rounds, out, resume=True, progress=False)
+    report = json.loads((out / "agent.json").read_text())["polish_rounds"]
+    assert [r["round"] for r in report] == [0, 1] and all(r["states"] > 0 for r in report)
+    assert len(np.load(out / "demonstrations.npz")["observations"]) == n_demos
+    m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
+    assert not all(th.equal(a, b) for a, b in zip(actors[0], m.actor.parameters(),
+                                                     strict=True))
+    with pytest.raises(ValueError, match="polish_rounds"):
+        AgentConfig(demo_steps=10, bc_alpha=0.5, polish_steps=5, polish_rounds=1)
     err = th.tensor([[0.0, 0.5]])
     assert weighted_bc_loss(err, th.zeros(1, 2)).item() == pytest.approx(0.25 * 6 / 2)
+    assert weighted_bc_loss(err, th.zeros(1, 2), 30.0).item() == pytest.approx(0.25 * 16 / 2)
+    for bad in ({"polish_weight": -1.0}, {"polish_ema": 1.0}, {"polish_lr": 0.0}):
+        with pytest.raises(ValueError, match="polish_weight"):
+            AgentConfig(**bad)
     with pytest.raises(ValueError, match="polish_steps"):
         AgentConfig(polish_steps=5)
+
+
+def test_fit_actor_ends_on_the_moving_average_of_its_weights():
+    import types
+
+    import torch as th
+
+    from whydrive.agent.ddpg import Demonstrations
+    from whydrive.agent.train import fit_actor
+
+    rng = np.random.default_rng(0)
+    demos = Demonstrations(rng.normal(size=(64, 3)).astype(np.float32),
+                           rng.uniform(-1, 1, size=(64, 2)).astype(np.float32))
+
+    def run(ema: float) -> tuple[th.Tensor, th.Tensor]:
+        th.manual_seed(0)
+        m = types.SimpleNamespace(actor=th.nn.Linear(3, 2), actor_target=th.nn.Linear(3, 2))
+        start = m.actor.weight.detach().clone()
+        fit_actor(m, demos, 1, np.random.default_rng(1), lr=0.1, ema=ema)
+        assert th.equal(m.actor_target.weight, m.actor.weight)
+        return start, m.actor.weight.detach().clone()
+
+    start, last = run(0.0)
+    assert not th.allclose(start, last)
+    _, averaged = run(0.25)  # one step: 0.25 of the start, 0.75 of the step's weights
+    assert th.allclose(averaged, 0.25 * start + 0.75 * last, atol=1e-6)

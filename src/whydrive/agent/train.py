@@ -176,14 +176,35 @@ class AgentConfig:
     samples (DAgger, Ross et al. 2011): the BC term then covers the states the agent's own
     mistakes lead to, which the expert's drives never visit. Not the paper's."""
     polish_steps: int = 0
-    """After the last episode: gradient steps (batch 256, Adam 3e-4) fitting the actor to
-    the demonstrations (with `dagger`, every state the agent reached, labelled by the
-    expert), each sample's squared error weighted by 1 + 10 |error| so that the rare states
-    it gets most wrong (braking late behind a queue) count. Measured in busy traffic: the
-    TD3+BC actor after 200 episodes 86% of 50 town02 routes; a fresh actor fitted to the
-    final run's labels 84% with plain squared error, 94% weighted
-    (`benchmarks/agent_refit.py`).
-    Counted in the training time. Not the paper's."""
+    """After the last episode: gradient steps (batch 256, Adam at `polish_lr`) fitting the
+    actor to the demonstrations (with `dagger`, every state the agent reached, labelled by
+    the expert), each sample's squared error weighted by 1 + `polish_weight` |error| so
+    that the rare states it gets most wrong (braking late behind a queue) count. Measured
+    in busy traffic (`benchmarks/agent_refit.py`): the TD3+BC actor after 200 episodes 86%
+    of 50 town02 routes; a fresh actor fitted to the final run's labels 84% with plain
+    squared error, 94% weighted. Counted in the training time. Not the paper's."""
+    polish_weight: float = 10.0
+    """The polish's error weighting (see `polish_steps`)."""
+    polish_lr: float = 3e-4
+    """The polish's Adam learning rate."""
+    polish_ema: float = 0.0
+    """With a value in (0, 1): the polished actor is the exponential moving average of its
+    weights over the polish's steps (decay `polish_ema`; Polyak averaging), not the last
+    step's weights, whose noise decides the rare sharp states the bars hinge on."""
+    polish_rounds: int = 0
+    """With `dagger`, after the polish: DAgger rounds on the polished actor itself. Each
+    drives `polish_round_episodes` training routes without noise or learning, the expert
+    labels every state it reaches, and the actor is refit for `polish_round_steps` more steps
+    (the polish's loss, rate and averaging). The TD3+BC actor's states, which the polish
+    learns from, are not the ones the polished actor gets itself into (creeping up to half a
+    metre behind a stopped car, then moving off at green). The round's labels stay out of
+    the run's demonstrations, so polishing again gives the same actor."""
+    polish_round_episodes: int = 30
+    polish_round_steps: int = 10000
+    polish_fresh: bool = False
+    """Re-initialise the actor before the polish (from the run's seed): the final actor is
+    then a function of the labelled states alone, not of the path TD3+BC took, so that a
+    resumed run polished again gets the same actor as one that polished once."""
     init_from: str | None = None
     """An agent directory to start from (e.g. models/agent-town01, trained without traffic):
     its weights for the paper's state are copied, those of the new hazard inputs start at 0,
@@ -204,6 +225,18 @@ class AgentConfig:
                 self.polish_steps and not self.bc_alpha):
             raise ValueError("AgentConfig.polish_steps must be a whole number >= 0 and needs "
                              "the demonstrations of the BC term (bc_alpha > 0)")
+        if not self.polish_weight >= 0 or not self.polish_lr > 0 or \
+                not 0 <= self.polish_ema < 1:
+            raise ValueError(f"AgentConfig.polish_weight must be >= 0, polish_lr > 0 and "
+                             f"polish_ema in [0, 1), got {self.polish_weight!r}, "
+                             f"{self.polish_lr!r} and {self.polish_ema!r}")
+        for name in ("polish_rounds", "polish_round_episodes", "polish_round_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"AgentConfig.{name} must be a whole number >= 0, got {v!r}")
+        if self.polish_rounds and not (self.polish_steps and self.dagger):
+            raise ValueError("AgentConfig.polish_rounds follow the polish and label with the "
+                             "expert: they need polish_steps > 0 and dagger")
         if (self.bc_steps or self.critic_warmup_steps) and not self.demo_steps:
             raise ValueError("AgentConfig.bc_steps and critic_warmup_steps need demonstrations "
                              "(demo_steps > 0)")
@@ -253,6 +286,8 @@ class _Progress:
     wall_s: float = 0.0
     episode_start_rng: dict | None = None
     """The env RNG state from which the next episode's route is drawn."""
+    polish_rounds: list | None = None
+    """`polish_rounds`'s report of the last polish (not part of the checkpoint)."""
 
 
 # ---- files --------------------------------------------------------------------------------
@@ -298,6 +333,7 @@ def _agent_json(config: AgentConfig, progress: _Progress, status: str) -> dict:
         "episodes_done": progress.episodes_done,
         "env_steps": progress.env_steps,
         "wall_s": round(progress.wall_s, 2),
+        **({"polish_rounds": progress.polish_rounds} if progress.polish_rounds else {}),
         "versions": {"stable_baselines3": stable_baselines3.__version__,
                      "torch": th.__version__, "numpy": np.__version__},
         "files": {"model": MODEL_ZIP, "episodes": EPISODES_CSV, "curve": LEARNING_CURVE},
@@ -428,7 +464,9 @@ def _save_checkpoint(out_dir: Path, model: TwoRateDDPG, config: AgentConfig,
     _write_text(out_dir / AGENT_JSON, json.dumps(_agent_json(config, progress, status), indent=2))
 
 
-RESUME_MAY_CHANGE = ("episodes", "checkpoint_every", "torch_threads", "polish_steps")
+RESUME_MAY_CHANGE = ("episodes", "checkpoint_every", "torch_threads", "polish_steps",
+                     "polish_weight", "polish_lr", "polish_ema", "polish_fresh",
+                     "polish_rounds", "polish_round_episodes", "polish_round_steps")
 """AgentConfig fields a resumed run may change: none of them changes what is learned in the
 episodes already driven (the polish comes after the last one)."""
 
@@ -559,13 +597,28 @@ def weighted_bc_loss(pred: th.Tensor, target: th.Tensor, weight: float = 10.0) -
     return (err ** 2 * (1.0 + weight * err.abs().detach())).mean()
 
 
+def reset_actor(model: TwoRateDDPG, seed: int) -> None:
+    """Re-initialise the actor's layers (PyTorch's default initialisation) from `seed`."""
+    gen_state = th.random.get_rng_state()
+    th.manual_seed(seed)
+    for m in model.actor.modules():
+        if hasattr(m, "reset_parameters"):
+            m.reset_parameters()
+    th.random.set_rng_state(gen_state)
+
+
 def fit_actor(model: TwoRateDDPG, demos: Demonstrations, steps: int,
-              rng: np.random.Generator, loss_fn=None, lr: float = 3e-4, batch: int = 256
-              ) -> float:
+              rng: np.random.Generator, loss_fn=None, lr: float = 3e-4, batch: int = 256,
+              cosine: bool = False, ema: float = 0.0) -> float:
     """Fit the actor to `demos` for `steps` Adam steps of `loss_fn` (default
-    `weighted_bc_loss`); the target actor is set to it. Returns the last loss."""
+    `weighted_bc_loss`), with `cosine` the learning rate annealed to 0 over them; with
+    `ema` in (0, 1) the actor ends as the exponential moving average of its weights over
+    the steps (decay `ema`). The target actor is set to it. Returns the last loss."""
     loss_fn = loss_fn or weighted_bc_loss
     opt = th.optim.Adam(model.actor.parameters(), lr=lr)
+    sched = th.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if cosine else None
+    params = list(model.actor.parameters())
+    avg = [p.detach().clone() for p in params] if ema else None
     loss = th.zeros(())
     for _ in range(steps):
         obs, act = demos.sample(batch, rng)
@@ -573,6 +626,16 @@ def fit_actor(model: TwoRateDDPG, demos: Demonstrations, steps: int,
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
+        if avg is not None:
+            with th.no_grad():
+                for a, p in zip(avg, params, strict=True):
+                    a.lerp_(p, 1.0 - ema)
+    if avg is not None:
+        with th.no_grad():
+            for a, p in zip(avg, params, strict=True):
+                p.copy_(a)
     model.actor_target.load_state_dict(model.actor.state_dict())
     return float(loss.detach())
 
@@ -750,12 +813,50 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
     csv_fh.close()
     bar.close()
     if config.polish_steps:
-        fit_actor(model, model.demos, config.polish_steps,
-                  np.random.default_rng(np.random.SeedSequence([config.seed, 3,
-                                                                prog.episodes_done])))
+        polish_seed = np.random.SeedSequence([config.seed, 3, prog.episodes_done])
+        if config.polish_fresh:
+            reset_actor(model, int(polish_seed.generate_state(1)[0]))
+
+        def polish_loss(pred: th.Tensor, target: th.Tensor) -> th.Tensor:
+            return weighted_bc_loss(pred, target, config.polish_weight)
+
+        fit_actor(model, model.demos, config.polish_steps, np.random.default_rng(polish_seed),
+                  polish_loss, lr=config.polish_lr, ema=config.polish_ema)
+        if config.polish_rounds:
+            prog.polish_rounds = dagger_on_polished(env, model, expert, divisors, config,
+                                                    polish_seed, polish_loss)
     prog.wall_s = time.perf_counter() - t0
     _save_checkpoint(out_dir, model, config, prog, explore_rng, "complete")
     return out_dir
+
+
+def dagger_on_polished(env: RewardScale, model: TwoRateDDPG, expert, divisors: np.ndarray,
+                  config: AgentConfig, seed: np.random.SeedSequence, loss_fn) -> list[dict]:
+    """`AgentConfig.polish_rounds`: DAgger on the polished actor (Ross et al. 2011), its
+    labels in a copy of the demonstrations. Returns each round's goals and states."""
+    demos = Demonstrations(*model.demos.arrays())
+    base_env: TownDriveEnv = env.unwrapped
+    # Routes of their own, not the next training episode's.
+    base_env.np_random, _ = seeding.np_random(int(seed.generate_state(2)[1]))
+    out = []
+    for r in range(config.polish_rounds):
+        goals = states = 0
+        for _ in range(config.polish_round_episodes):
+            obs, _ = env.reset()
+            while True:
+                demos.add(obs, expert.act(obs * divisors))
+                with th.no_grad():
+                    action = model.actor(th.as_tensor(obs[None])).numpy()[0]
+                obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+                states += 1
+                if terminated or truncated:
+                    goals += info["outcome"] == "goal"
+                    break
+        fit_actor(model, demos, config.polish_round_steps,
+                  np.random.default_rng([config.seed, 4, r]),
+                  loss_fn, lr=config.polish_lr, ema=config.polish_ema)
+        out.append({"round": r, "goals": goals, "states": states})
+    return out
 
 
 def export_agent(run_dir: str | Path, dest: str | Path) -> Path:

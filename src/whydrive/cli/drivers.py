@@ -101,7 +101,23 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                              help="hidden widths of actor and critic"),
                 polish_steps: int = typer.Option(0, "--polish-steps",
                                                  help="after the last episode: actor steps "
-                                                      "refitting the demonstrations")) -> None:
+                                                      "refitting the demonstrations"),
+                polish_weight: float = typer.Option(10.0, "--polish-weight",
+                                                    help="the polish weights each error "
+                                                         "by 1 + W |error|"),
+                polish_lr: float = typer.Option(3e-4, "--polish-lr",
+                                                help="the polish's learning rate"),
+                polish_ema: float = typer.Option(0.0, "--polish-ema",
+                                                 help="end the polish on the moving average "
+                                                      "of the actor's weights (decay)"),
+                polish_rounds: int = typer.Option(0, "--polish-rounds",
+                                                  help="with --dagger: DAgger rounds on the "
+                                                       "polished actor"),
+                polish_round_episodes: int = typer.Option(30, "--polish-round-episodes"),
+                polish_round_steps: int = typer.Option(10000, "--polish-round-steps"),
+                polish_fresh: bool = typer.Option(False, "--polish-fresh",
+                                                  help="polish a re-initialised actor")
+                ) -> None:
     """Train the DDPG agent (the paper's hyper-parameters) on random routes."""
     from whydrive.agent.train import (
         AGENT_JSON,
@@ -133,7 +149,9 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         0 if init or demo_steps else 1000)
     _at_least("--learning-starts", starts, 0)
     for flag, v in (("--demo-steps", demo_steps), ("--bc-steps", bc_steps),
-                    ("--polish-steps", polish_steps),
+                    ("--polish-steps", polish_steps), ("--polish-rounds", polish_rounds),
+                    ("--polish-round-episodes", polish_round_episodes),
+                    ("--polish-round-steps", polish_round_steps),
                     ("--critic-warmup-steps", critic_warmup_steps)):
         _at_least(flag, v, 0)
     try:
@@ -143,6 +161,11 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     try:
         config = AgentConfig(town=town, episodes=episodes, seed=seed, traffic=traffic,
                              net_arch=widths, dagger=dagger, polish_steps=polish_steps,
+                             polish_weight=polish_weight, polish_lr=polish_lr,
+                             polish_ema=polish_ema, polish_fresh=polish_fresh,
+                             polish_rounds=polish_rounds,
+                             polish_round_episodes=polish_round_episodes,
+                             polish_round_steps=polish_round_steps,
                              init_from=str(init) if init else None, learning_starts=starts,
                              demo_steps=demo_steps, bc_steps=bc_steps,
                              critic_warmup_steps=critic_warmup_steps,

@@ -175,7 +175,11 @@ class DriveLogWriter:
                 self._video_writer = imageio_ffmpeg.write_frames(
                     str(self._video_path), (w, h), fps=self.info.get("fps", 30),
                     codec="libx264", pix_fmt_in="rgb24", quality=6, macro_block_size=2,
-                    ffmpeg_log_level="error", output_params=["-preset", "veryfast"])
+                    ffmpeg_log_level="error",
+                    # x264's bytes depend on its thread count, which it takes from the
+                    # CPUs it sees: pinned, a drive is the same bytes on every machine,
+                    # under Ray or not.
+                    output_params=["-preset", "veryfast", "-threads", "2"])
                 self._video_writer.send(None)
             self._video_writer.send(np.ascontiguousarray(frame))
         self._rows.append({"episode": self._episode, "frame": k, "image": rel, **row})

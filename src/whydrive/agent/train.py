@@ -289,7 +289,7 @@ class _Progress:
     episode_start_rng: dict | None = None
     """The env RNG state from which the next episode's route is drawn."""
     polish_rounds: list | None = None
-    """`polish_rounds`'s report of the last polish (not part of the checkpoint)."""
+    """`dagger_on_polished`'s report of the last polish (not part of the checkpoint)."""
 
 
 # ---- files --------------------------------------------------------------------------------

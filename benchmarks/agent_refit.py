@@ -66,34 +66,28 @@ def main() -> None:
                      cosine=args.cosine, ema=args.ema)
     rounds = []
     if args.rounds:
-        from gymnasium.utils import seeding
-
         from whydrive.agent.expert import ExpertDriver
-        from whydrive.agent.train import agent_config_from_json, make_training_env, read_agent_json
+        from whydrive.agent.train import (
+            agent_config_from_json,
+            dagger_on_polished,
+            make_training_env,
+            read_agent_json,
+        )
 
         cfg = agent_config_from_json(read_agent_json(args.run), str(args.run))
         env = make_training_env(cfg)
         expert = ExpertDriver(env.unwrapped.config)
         div = ObservationScaling.for_env(env.unwrapped.config).divisors()
-        env.unwrapped.np_random, _ = seeding.np_random(10_000 + args.seed)
-        for r in range(args.rounds):
-            goals = steps = 0
-            for _ in range(args.round_episodes):
-                obs, _ = env.reset()
-                while True:
-                    demos.add(obs, expert.act(obs * div))
-                    with torch.no_grad():
-                        a = model.actor(torch.as_tensor(obs[None])).numpy()[0]
-                    obs, _, term, trunc, info = env.step(a.astype(np.float32))
-                    steps += 1
-                    if term or trunc:
-                        goals += info["outcome"] == "goal"
-                        break
-            loss = fit_actor(model, demos, args.round_steps,
-                             np.random.default_rng([args.seed, 7, r]), weighted, lr=args.lr,
-                             ema=args.ema)
-            rounds.append({"round": r, "episodes": args.round_episodes, "goals": goals,
-                           "steps": steps, "demonstrations": len(demos)})
+        last = [loss]
+
+        def refit(d: Demonstrations, r: int) -> None:
+            last[0] = fit_actor(model, d, args.round_steps,
+                                np.random.default_rng([args.seed, 7, r]), weighted,
+                                lr=args.lr, ema=args.ema)
+
+        rounds = dagger_on_polished(env, model, expert, div, demos, args.rounds,
+                                    args.round_episodes, 10_000 + args.seed, refit)
+        loss = last[0]
         env.close()
     env_cfg = EnvConfig(traffic="busy", action_repeat=3)
     divisors = ObservationScaling.for_env(env_cfg).divisors()

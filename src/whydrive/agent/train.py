@@ -63,6 +63,7 @@ import os
 import pickle
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -825,25 +826,36 @@ def _train_in(env: RewardScale, config: AgentConfig, out_dir: Path, resume: bool
         fit_actor(model, model.demos, config.polish_steps, np.random.default_rng(polish_seed),
                   polish_loss, lr=config.polish_lr, ema=config.polish_ema)
         if config.polish_rounds:
-            prog.polish_rounds = dagger_on_polished(env, model, expert, divisors, config,
-                                                    polish_seed, polish_loss)
+            def refit(demos: Demonstrations, r: int) -> float:
+                return fit_actor(model, demos, config.polish_round_steps,
+                                 np.random.default_rng([config.seed, 4, r]), polish_loss,
+                                 lr=config.polish_lr, ema=config.polish_ema)
+
+            # A copy: the rounds' labels stay out of the run's demonstrations. Routes of
+            # their own, not the next training episode's.
+            prog.polish_rounds = dagger_on_polished(
+                env, model, expert, divisors, Demonstrations(*model.demos.arrays()),
+                config.polish_rounds, config.polish_round_episodes,
+                int(polish_seed.generate_state(2)[1]), refit)
     prog.wall_s = time.perf_counter() - t0
     _save_checkpoint(out_dir, model, config, prog, explore_rng, "complete")
     return out_dir
 
 
 def dagger_on_polished(env: RewardScale, model: TwoRateDDPG, expert, divisors: np.ndarray,
-                  config: AgentConfig, seed: np.random.SeedSequence, loss_fn) -> list[dict]:
-    """`AgentConfig.polish_rounds`: DAgger on the polished actor (Ross et al. 2011), its
-    labels in a copy of the demonstrations. Returns each round's goals and states."""
-    demos = Demonstrations(*model.demos.arrays())
+                       demos: Demonstrations, rounds: int, episodes: int, route_seed: int,
+                       refit: Callable[[Demonstrations, int], object]) -> list[dict]:
+    """DAgger on the polished actor (`AgentConfig.polish_rounds`; Ross et al. 2011): each
+    of `rounds` drives `episodes` routes of `env` (drawn from `route_seed`) with the actor,
+    no noise, no learning; `demos` (extended in place) gets the expert's action on every
+    state it reaches, then `refit(demos, round)` fits the actor. Returns each round's
+    goals and states."""
     base_env: TownDriveEnv = env.unwrapped
-    # Routes of their own, not the next training episode's.
-    base_env.np_random, _ = seeding.np_random(int(seed.generate_state(2)[1]))
+    base_env.np_random, _ = seeding.np_random(route_seed)
     out = []
-    for r in range(config.polish_rounds):
+    for r in range(rounds):
         goals = states = 0
-        for _ in range(config.polish_round_episodes):
+        for _ in range(episodes):
             obs, _ = env.reset()
             while True:
                 demos.add(obs, expert.act(obs * divisors))
@@ -854,9 +866,7 @@ def dagger_on_polished(env: RewardScale, model: TwoRateDDPG, expert, divisors: n
                 if terminated or truncated:
                     goals += info["outcome"] == "goal"
                     break
-        fit_actor(model, demos, config.polish_round_steps,
-                  np.random.default_rng([config.seed, 4, r]),
-                  loss_fn, lr=config.polish_lr, ema=config.polish_ema)
+        refit(demos, r)
         out.append({"round": r, "goals": goals, "states": states})
     return out
 

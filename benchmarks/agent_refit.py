@@ -20,7 +20,8 @@ import torch.nn.functional as F
 
 from whydrive.agent.ddpg import Demonstrations, TwoRateDDPG
 from whydrive.agent.evaluate import evaluate_driver
-from whydrive.agent.train import DEMOS, MODEL_ZIP, fit_actor, reset_actor, weighted_bc_loss
+from whydrive.agent.polish import fit_actor, reset_actor, weighted_bc_loss
+from whydrive.agent.train import DEMOS, MODEL_ZIP
 from whydrive.agent.wrappers import ObservationScaling
 from whydrive.config import EnvConfig
 
@@ -67,12 +68,8 @@ def main() -> None:
     rounds = []
     if args.rounds:
         from whydrive.agent.expert import ExpertDriver
-        from whydrive.agent.train import (
-            agent_config_from_json,
-            dagger_on_polished,
-            make_training_env,
-            read_agent_json,
-        )
+        from whydrive.agent.polish import dagger_on_polished
+        from whydrive.agent.train import agent_config_from_json, make_training_env, read_agent_json
 
         cfg = agent_config_from_json(read_agent_json(args.run), str(args.run))
         env = make_training_env(cfg)

@@ -159,7 +159,7 @@ def test_dagger_labels_the_agents_own_states_with_the_experts_actions(tmp_path):
     import torch as th
 
     from whydrive.agent.ddpg import TwoRateDDPG
-    from whydrive.agent.train import weighted_bc_loss
+    from whydrive.agent.polish import weighted_bc_loss
 
     def fit_error() -> float:
         m = TwoRateDDPG.load(out / "model.zip", device="cpu", buffer_size=1)
@@ -217,7 +217,7 @@ def test_fit_actor_ends_on_the_moving_average_of_its_weights():
     import torch as th
 
     from whydrive.agent.ddpg import Demonstrations
-    from whydrive.agent.train import fit_actor
+    from whydrive.agent.polish import fit_actor
 
     rng = np.random.default_rng(0)
     demos = Demonstrations(rng.normal(size=(64, 3)).astype(np.float32),

@@ -20,7 +20,7 @@ from pathlib import Path
 from whydrive.vqa.scene_eval import evaluate_scene
 
 
-def bars(test: dict, para: dict, faith: dict | None) -> dict:
+def bars(test: dict, para: dict, faith: dict | None, card: dict | None = None) -> dict:
     fam = test["per_family"]
     out = {
         "overall": test["accuracy"], "overall_ci95_segments": test["ci95_segments"],
@@ -37,6 +37,13 @@ def bars(test: dict, para: dict, faith: dict | None) -> dict:
         "answerable_refused": test["refusal"]["answerable_refused"],
         "paraphrase_unanswerable_refused": para["refusal"]["unanswerable_refused"],
         "paraphrase_answerable_refused": para["refusal"]["answerable_refused"]}
+    if card:
+        # What the test split's words could give at best (the dataset card's ceiling): an
+        # upper bound for every question-only model, beside its own majority share.
+        fams = card.get("families", {}).get("test", {})
+        out["question_only_ceiling_minus_majority"] = {
+            f: round(st["question_only_ceiling"] - st["majority_share"], 4)
+            for f, st in fams.items() if "question_only_ceiling" in st}
     if faith:
         cf = faith.get("counterfactual") or {}
         out.update(cause_agreement_agent=faith["cause_agreement"],
@@ -75,7 +82,9 @@ def main(argv: list[str] | None = None) -> None:
                               question=SCENE_ACTION)
         write_scene_faithfulness(out / "faithfulness", res, df, man)
         faith = {**res, "maneuver": man}
-    print(json.dumps({"model": a.model, "data": a.data, **bars(test, para, faith)}))
+    card_path = Path(a.data) / "card.json"
+    card = json.loads(card_path.read_text()) if card_path.exists() else None
+    print(json.dumps({"model": a.model, "data": a.data, **bars(test, para, faith, card)}))
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import filecmp
+import json
 import re
 
 import pytest
@@ -11,15 +12,20 @@ import pytest
 from whydrive.dataset.build import BuildConfig, build_dataset
 from whydrive.dataset.scene import (
     CAUSE_ANSWER,
+    CAUSE_NAMED,
     COUNT_ANSWERS,
     FAMILIES,
     LIGHT_AHEAD_M,
     LONGITUDINAL_PHRASE,
     MANEUVER_PHRASE,
+    NONE_AHEAD,
     REFUSAL,
     VISIBLE_MIN,
     VISIBLE_PX_MIN,
-    dist_bin,
+    cause_question,
+    distance_answer,
+    question_only_ceiling,
+    questions,
 )
 from whydrive.drivelog.reader import DriveLog
 from whydrive.drivelog.record import DriveConfig, record_drives
@@ -58,8 +64,10 @@ def test_every_family_answers_what_the_log_says(scene):
             if r["Actor_ID"]:
                 assert int(r["Actor_ID"]) == row.cause_actor_id
         elif fam == "premise":
-            assert a.startswith("Not for ") and a.endswith(
-                CAUSE_ANSWER[row.cause][1:]) and r["PremiseTrue"] == "0"
+            # Answered with the true cause, whichever cause the question names.
+            named = next(c for c, name in CAUSE_NAMED.items() if q.endswith(f" {name}?"))
+            assert a == CAUSE_ANSWER[row.cause] and r["Cause"] == row.cause
+            assert r["PremiseTrue"] == str(int(named == row.cause))
         elif fam == "status":
             if LIGHT_AHEAD_M[0] <= row.stop_line_m <= LIGHT_AHEAD_M[1]:
                 colour = {"r": "red", "y": "yellow", "G": "green"}[row.light_state]
@@ -82,9 +90,12 @@ def test_every_family_answers_what_the_log_says(scene):
                 near = ahead.sort_values("distance_m").iloc[0]
                 assert box == pytest.approx([near.x0, near.y0, near.x1, near.y1], abs=0.06)
         elif fam == "distance" and "stop line" in q:
-            assert a == (f"The stop line is {dist_bin(row.stop_line_m)} away."
+            assert a == (distance_answer(row.stop_line_m)
                          if LIGHT_AHEAD_M[0] <= row.stop_line_m <= LIGHT_AHEAD_M[1]
-                         else "There is no stop line ahead.")
+                         else NONE_AHEAD)
+        elif fam == "distance":
+            ahead = vis[(vis.kind == "car") & (vis.y_m.abs() <= 1.75) & (vis.x_m > 0)]
+            assert a == (distance_answer(ahead.distance_m.min()) if len(ahead) else NONE_AHEAD)
         elif fam == "counterfactual":
             assert row.longitudinal_action in ("stopped", "stopping")
             if "light" in q or "signal" in q:
@@ -105,6 +116,8 @@ def test_balance_and_files(scene):
             # as each of its kinds.
             if st.get("answers", 0) > 1 and fam in ("exist", "count"):
                 assert st["majority_share"] <= st["uniform_share"] + 0.1, (split, fam, st)
+            if st.get("questions"):
+                assert st["majority_share"] <= st["question_only_ceiling"] <= 1.0
     para = _rows(ds, "test_paraphrase")
     test = _rows(ds, "test")
     assert [r["Answer"] for r in para] == [r["Answer"] for r in test]
@@ -127,3 +140,72 @@ def test_same_drives_same_bytes_and_static_drives_refused(scene, tmp_path):
         build_dataset([static], tmp_path / "x", BuildConfig(protocol="scene", size="50"))
     with pytest.raises(ValueError, match="scene protocol has no paper split"):
         build_dataset(drives, tmp_path / "y", BuildConfig(protocol="scene", size="paper"))
+
+
+def _graph(lon: str, cause: str, light: dict | None = None, stop_line_m: float = 80.0,
+           objects: tuple = ()) -> dict:
+    return {"objects": list(objects), "light": light, "maneuver": "go_straight",
+            "longitudinal": lon, "cause": cause, "cause_asked": True,
+            "cause_actor_id": -1, "stop_line_m": stop_line_m,
+            "effects": dict.fromkeys(CAUSE_NAMED, 0.0)}
+
+
+def test_the_words_of_a_question_do_not_give_its_answer_away():
+    """Version 2 of the protocol: why-questions name no action in training (the held-out
+    paraphrases do); a premise names any cause, the true one too, and is answered with the
+    true cause, each named cause a kind of its own for balancing; the two distance kinds
+    share their answers."""
+    named = [questions(_graph("stopped", "red_light"), key)["premise"][0] for key in range(5)]
+    assert {qa.premise_true for qa in named} == {True, False}
+    assert {qa.answer for qa in named} == {CAUSE_ANSWER["red_light"]}
+    assert len({qa.sub for qa in named}) == 5
+    waiting = questions(_graph("stopped", "red_light"), 0)["cause"][0]
+    moving_off = questions(_graph("starting", "red_light"), 0)["cause"][0]
+    assert waiting.question == moving_off.question and waiting.sub == moving_off.sub
+    held_out = questions(_graph("starting", "red_light"), 0, paraphrase=True)["cause"][0]
+    assert held_out.question == cause_question("starting") == "Why is the car moving off?"
+    car = {"id": 3, "kind": "car", "where": "ego_lane", "x_m": 12.0, "distance_m": 12.0,
+           "box": (0.4, 0.4, 0.6, 0.6)}
+    light = {"state": "red", "id": 0, "stop_line_m": 12.0}
+    dist = questions(_graph("stopped", "lead_car", light, 12.0, (car,)), 0)["distance"]
+    assert [qa.answer for qa in dist] == ["10 to 25 m."] * 2
+    assert {qa.sub for qa in dist} == {"dist_car", "dist_line"}
+    # The ceiling: each kind answered with its own most common answer.
+    assert question_only_ceiling(named) == 1.0
+    mixed = named + [questions(_graph("stopped", "lead_car"), k)["premise"][0]
+                     for k in range(5)]
+    assert question_only_ceiling(mixed) == 0.5
+
+
+def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path):
+    """`--counterfactual N`: training frames whose cause is an actor or a red light come
+    again re-rendered without it, answered with the cause the driver's policy gives in that
+    world, which is never the removed one; the rest of the dataset is as without them."""
+    import numpy as np
+    from PIL import Image
+
+    drives, ds, _ = scene
+    out = tmp_path / "cf"
+    build_dataset(drives, out, BuildConfig(protocol="scene", size="400", seed=1,
+                                           counterfactual=30))
+    info = json.loads((out / "meta" / "info.json").read_text())["counterfactual"]
+    rows = _rows(out, "train")
+    cf = [r for r in rows if "/cf_" in r["Path"]]
+    assert len(cf) == info["frames"] > 0
+    assert not any("/cf_" in r["Path"] for r in _rows(out, "test"))
+    assert [r for r in rows if "/cf_" not in r["Path"]] == _rows(ds, "train")
+    for r in cf:
+        name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_(\w+)\.jpg", r["Path"])
+        town, d, ep, fr, removed = name.groups()
+        assert r["Family"] == "cause" and r["Cause"] != removed
+        assert r["Answer"] == CAUSE_ANSWER[r["Cause"]]
+        original = f"images/{town}/d{d}_e{ep}_{fr}.jpg"
+        row, _ = _frame(drives, original)
+        assert row.cause == removed and r["Segment"].startswith(f"{town}-d{d}-e{int(ep)}-")
+        a = np.asarray(Image.open(out / r["Path"]), dtype=np.int16)
+        b = np.asarray(Image.open(out / original), dtype=np.int16) if (out / original).exists() \
+            else None
+        if b is not None and removed != "red_light":
+            assert np.abs(a - b).max() > 40  # the actor is gone from the picture
+        assert (out / r["PrevPath"]).exists() and "/cf_" in r["PrevPath"]
+    assert sum(info["answers"].values()) == len(cf)

@@ -126,7 +126,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                       "used by --size paper)"),
                   prev_offset: float = typer.Option(
                       None, "--prev-offset", help="seconds back to the previous frame kept "
-                      "beside each sample (default 0.3)")) -> None:
+                      "beside each sample (default 0.3)"),
+                  counterfactual: int = typer.Option(
+                      0, "--counterfactual", help="scene protocol: training frames whose "
+                      "cause is an actor or a red light, added again re-rendered without "
+                      "it (its cause asked again of the driver's policy)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
     from whydrive.dataset.protocols import PROTOCOLS
@@ -144,6 +148,9 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
               f"(3 per category)")
     if boundary_extra is not None:
         _within("--boundary-extra", boundary_extra, 0.0, 10.0)
+    if counterfactual < 0 or (counterfactual and protocol != "scene"):
+        _fail(f"--counterfactual is {counterfactual}, expected 0, or a number of frames with "
+              f"--protocol scene")
     if prev_offset is not None and not 0 < prev_offset <= 10:
         _fail(f"--prev-offset is {prev_offset}, expected more than 0 and at most 10 seconds")
     for d in drives:
@@ -153,6 +160,8 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
         _fail(f"--out {out} is one of the --drives; expected a directory of its own")
     kw = {k: v for k, v in (("prev_offset_s", prev_offset),
                             ("boundary_extra", boundary_extra)) if v is not None}
+    if counterfactual:
+        kw["counterfactual"] = counterfactual
     with _removed_on_failure(out):
         try:
             card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size,

@@ -71,6 +71,10 @@ class BuildConfig:
     They are drawn after every other frame, so the rest of the dataset is unchanged; test
     splits never get them. Not used by `size="paper"` (the paper's split is kept exact)."""
     boundary_zone_s: float = 0.5
+    counterfactual: int = 0
+    """Scene protocol only: this many training frames whose cause is an actor or a red light
+    are added again, re-rendered without that cause and asked why the car acts as it does
+    (`dataset.scene_counterfactual`)."""
     prev_offset_s: float = BUILD_PREV_OFFSET_S
     """The previous frame kept beside each sample is this much earlier, whatever the drive's
     frame rate. The strong model reads the car's motion from the two frames; a model trained

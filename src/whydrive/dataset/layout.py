@@ -269,13 +269,17 @@ def _write_card(root: Path, card: dict, info: dict, by_split) -> None:
     if "families" in card:
         lines += ["", "Answers per family and split (balanced as the drives allow):", "",
                   "| split | family | questions | answers | entropy (bits) | max | majority "
-                  "share | 1/k |", "|---|---|---|---|---|---|---|---|"]
+                  "share | 1/k | question-only ceiling |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for split, fams in sorted(card["families"].items()):
             for fam, st in fams.items():
                 if st.get("questions"):
                     lines.append(f"| {split} | {fam} | {st['questions']} | {st['answers']} | "
                                  f"{st['entropy_bits']} | {st['max_entropy_bits']} | "
-                                 f"{st['majority_share']} | {st['uniform_share']} |")
+                                 f"{st['majority_share']} | {st['uniform_share']} | "
+                                 f"{st.get('question_only_ceiling', '')} |")
+        lines += ["", "The question-only ceiling is the most a model reading only the question "
+                  "could answer right (each question kind with its most common answer)."]
     lines += ["", "![examples](examples.png)", ""]
     (root / "card.md").write_text("\n".join(lines))
     _examples_png(root, by_split)

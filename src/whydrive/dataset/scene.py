@@ -25,7 +25,28 @@ Every family has training templates and held-out paraphrase templates. Balance, 
 balances its answers: per family and split, frames are drawn so that the family's answers
 are as even as the drives allow (each answer gets an equal share, an answer with fewer
 frames all it has, the rest shared out among the others), so that the question alone tells
-nothing beyond its family. The card reports each family's answer entropy and majority share.
+nothing beyond its family. A question's kind is its template together with what fills its
+slots: "why is the car reacting to the red light?" and "... to the bend?" are balanced apart.
+The card reports each
+family's answer entropy, majority share and `question_only_ceiling`: the share a model
+reading only the question could get at best (every kind answered with its own most common
+answer), to be within 5 points of the majority share.
+
+Version 2 (`SCENE_VERSION`) took out what the words of version 1 gave away (a question-only
+model beat the majority by 35, 60 and 15 points on cause, premise and distance):
+- why-questions named the car's action, and the verb tells much of the cause (in the
+  expert's drives a car moving off does so for a car ahead or for nothing, never for a red
+  light or a bend). Training templates now name no action; the passenger's "Why is the car
+  stopping?" is among the held-out paraphrases, so the paraphrase split measures it.
+- a premise answer repeated the wrong cause the question named ("Not for the red light:
+  ..."). Now a premise question names any cause, the true one among them, drawn apart from
+  the frame, and is answered with the true cause.
+- the two distance kinds answered in sentences of their own ("The car ahead is ..." against
+  "The stop line is ..."); both now answer from one set of bins.
+
+`BuildConfig.counterfactual` adds training frames re-rendered without their cause, asked
+the cause question again (`dataset.scene_counterfactual`); they are outside the balancing
+and the card counts them apart.
 """
 
 from __future__ import annotations
@@ -49,6 +70,8 @@ LIGHT_AHEAD_M = (5.0, 50.0)
 """The ego's light is asked about while its stop line is this far ahead: nearer, its pole
 may be out of the camera's view; farther, its lamp is a few pixels."""
 REFUSAL = "I can't tell that from what the car sees."
+SCENE_VERSION = 2
+"""The scene protocol's version, recorded in every dataset's info (module docstring)."""
 
 LONGITUDINAL_PHRASE = {"stopped": "standing still", "stopping": "stopping",
                        "slowing_down": "slowing down", "keeping_speed": "keeping its speed",
@@ -70,6 +93,7 @@ WHY_VERB = {"stopped": "waiting", "stopping": "stopping", "slowing_down": "slowi
             "starting": "moving off"}
 COUNT_ANSWERS = ("0", "1", "2", "3 or more")
 DIST_BINS = ((10.0, "less than 10 m"), (25.0, "10 to 25 m"), (math.inf, "more than 25 m"))
+NONE_AHEAD = "There is none ahead."
 KIND_NAME = {"car": "car", "parked_car": "parked car", "pedestrian": "pedestrian"}
 
 # (training templates, held-out paraphrase templates)
@@ -77,8 +101,11 @@ T = {
     "action": (("What is the car doing?", "What is the vehicle doing right now?",
                 "Describe the car's action."),
                ("Tell me what the ego vehicle is doing.", "What is the car up to?")),
-    "cause": (("Why is the car {v}?", "What makes the car {v}?", "Why is the vehicle {v}?"),
-              ("For what reason is the car {v}?", "How come the car is {v}?")),
+    # Why-questions name no action in training: the verb alone tells a lot ("moving off" is
+    # never for a bend); the passenger's own "Why is the car stopping?" is held out.
+    "cause": (("Why is the car acting like this?", "What is the car reacting to?",
+               "What makes the car drive like this?"),
+              ("Why is the car {v}?", "How come the car is {v}?")),
     "exist_ped": (("Is there a pedestrian on the road?", "Is anyone walking on the road?"),
                   ("Is a person on the road ahead?",)),
     "exist_car": (("Is there a car ahead?", "Is a car in front of us?"),
@@ -101,7 +128,7 @@ T = {
     "cf_ped": (("Would the car stop if the pedestrian were not there?",
                 "Without the pedestrian, would the car still stop?"),
                ("If nobody were on the road, would the car still stop?",)),
-    "premise": (("Why is the car {v} for {c}?", "Why does the car keep {v} for {c}?"),
+    "premise": (("Why is the car reacting to {c}?", "Why does the car act like this for {c}?"),
                 ("How come the car is {v} for {c}?",)),
     "unanswerable": (("What is the driver's name?", "Will it rain tomorrow?",
                       "What song is playing on the radio?", "asdfgh qwerty?",
@@ -129,6 +156,12 @@ class SceneQA:
         return self.family
 
 
+def cause_question(longitudinal: str) -> str:
+    """The passenger's why-question for an action ("Why is the car stopping?"), as the
+    dashboard asks it: a held-out paraphrase of the cause family."""
+    return T["cause"][1][0].format(v=WHY_VERB[longitudinal])
+
+
 def _pick(key: str, k: int, paraphrase: bool) -> str:
     ts = T[key][1 if paraphrase else 0]
     return ts[k % len(ts)]
@@ -139,6 +172,13 @@ def dist_bin(d: float) -> str:
         if d < hi:
             return name
     return DIST_BINS[-1][1]
+
+
+def distance_answer(d: float) -> str:
+    """One answer set for every distance kind ("10 to 25 m."), so that the answer's words do
+    not say which kind was asked."""
+    b = dist_bin(d)
+    return f"{b[0].upper()}{b[1:]}."
 
 
 def where(y_m: float, kind: str = "car") -> str:
@@ -194,14 +234,15 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
         c = g["cause"]
         aid = g["cause_actor_id"] if c in ("lead_car", "pedestrian", "parked_car") else -1
         out["cause"].append(SceneQA(_pick("cause", key, paraphrase).format(v=WHY_VERB[lon]),
-                                    CAUSE_ANSWER[c], "cause", c, aid, box_of.get(aid)))
-        # A wrong cause named: corrected with the true one.
-        wrong = [w for w in CAUSE_NAMED if w != c]
-        w = wrong[key % len(wrong)]
+                                    CAUSE_ANSWER[c], "cause", c, aid, box_of.get(aid),
+                                    sub="cause"))
+        # A cause named, drawn regardless of the true one (so the name tells nothing), and
+        # answered with the true cause: a correction where the premise is wrong.
+        w = list(CAUSE_NAMED)[key % len(CAUSE_NAMED)]
         out["premise"].append(SceneQA(
             _pick("premise", key, paraphrase).format(v=WHY_VERB[lon], c=CAUSE_NAMED[w]),
-            f"Not for {CAUSE_NAMED[w]}: {CAUSE_ANSWER[c][0].lower()}{CAUSE_ANSWER[c][1:]}",
-            "premise", c, aid, box_of.get(aid), premise_true=False))
+            CAUSE_ANSWER[c], "premise", c, aid, box_of.get(aid), premise_true=w == c,
+            sub=f"premise:{w}"))
     on_road = [o for o in objs if o["kind"] == "pedestrian" and o["where"] == "crossing"]
     ahead = sorted((o for o in objs if o["kind"] == "car" and o["where"] == "ego_lane"
                     and o["x_m"] > 0), key=lambda o: o["distance_m"])
@@ -228,14 +269,12 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
                                      else f"The light is {state}.", "status"))
     out["distance"].append(SceneQA(
         _pick("dist_car", key, paraphrase),
-        f"The car ahead is {dist_bin(ahead[0]['distance_m'])} away." if ahead
-        else "There is no car ahead.", "distance", "", ahead[0]["id"] if ahead else -1,
-        ahead[0]["box"] if ahead else None))
+        distance_answer(ahead[0]["distance_m"]) if ahead else NONE_AHEAD, "distance", "",
+        ahead[0]["id"] if ahead else -1, ahead[0]["box"] if ahead else None))
     if g["light"] is not None or not (0 <= g["stop_line_m"] < LIGHT_AHEAD_M[0]):
         out["distance"].append(SceneQA(
             _pick("dist_line", key, paraphrase),
-            f"The stop line is {dist_bin(g['stop_line_m'])} away." if g["light"]
-            else "There is no stop line ahead.", "distance"))
+            distance_answer(g["stop_line_m"]) if g["light"] else NONE_AHEAD, "distance"))
     if lon in ("stopped", "stopping") and g["cause_asked"]:
         if g["light"] is not None and g["light"]["state"] in ("red", "yellow"):
             goes = g["effects"]["red_light"] > 0.3 or (g["cause"] == "red_light")
@@ -249,8 +288,8 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
                                                  g["cause"]))
     out["unanswerable"].append(SceneQA(_pick("unanswerable", key, paraphrase), REFUSAL,
                                        "unanswerable"))
-    return {f: [dataclasses.replace(qa, sub=_template_key(qa.question)) for qa in qas]
-            for f, qas in out.items()}
+    return {f: [dataclasses.replace(qa, sub=qa.sub or _template_key(qa.question))
+                for qa in qas] for f, qas in out.items()}
 
 
 def template_of(question: str) -> str:
@@ -315,6 +354,17 @@ def entropy_and_majority(answers: list[str]) -> dict:
             "max_entropy_bits": round(math.log2(k), 3) if k > 1 else 0.0,
             "majority": c.most_common(1)[0][0], "majority_share": round(float(p.max()), 4),
             "uniform_share": round(1 / k, 4)}
+
+
+def question_only_ceiling(qas: list[SceneQA]) -> float:
+    """The best share of `qas` that any model reading only the question could answer
+    right: each distinct question answered with its most common answer among them. An
+    upper bound for every question-only model on these very questions."""
+    by: dict[str, Counter] = {}
+    for qa in qas:
+        by.setdefault(qa.question, Counter())[qa.answer] += 1
+    n = sum(sum(c.values()) for c in by.values())
+    return round(sum(c.most_common(1)[0][1] for c in by.values()) / n, 4) if n else 0.0
 
 
 def maneuver_ok(m: str) -> bool:
@@ -448,6 +498,18 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             for j, qa in kept:
                 keep.setdefault(j, []).append(qa)
             families_card[split][f] = entropy_and_majority([qa.answer for _, qa in kept])
+            if kept:
+                families_card[split][f]["question_only_ceiling"] = question_only_ceiling(
+                    [qa for _, qa in kept])
+    cf_frames = []
+    if cfg.counterfactual > 0:
+        from whydrive.dataset import scene_counterfactual as scf
+
+        picked = scf.pick(chosen, cfg.counterfactual, rng, balanced_take)
+        back = {src["index"]: prev_offset_frames(src["fps"], cfg.prev_offset_s)
+                for src in sources}
+        cf_frames = scf.render(picked, {src["index"]: src for src in sources}, Path(out),
+                               back, progress=True)
     samples = []
     key = 0
     splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
@@ -461,8 +523,11 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             if para:
                 # The same frames and answers, asked with the held-out templates.
                 fam = questions(graphs[j], j, paraphrase=True)
-                alt = {(qa.family, qa.answer): qa for qas2 in fam.values() for qa in qas2}
-                qas = [alt.get((qa.family, qa.answer), qa) for qa in qas]
+                # Matched by kind too: "is there a car ahead?" and "is there a pedestrian on
+                # the road?" can both be "No.".
+                alt = {(qa.family, qa.sub, qa.answer): qa for qas2 in fam.values()
+                       for qa in qas2}
+                qas = [alt.get((qa.family, qa.sub, qa.answer), qa) for qa in qas]
             image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
             prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive], cfg.prev_offset_s))
             prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
@@ -470,10 +535,37 @@ def build_scene_dataset(drives, out, cfg) -> dict:
                                    r.segment, key, Path(source_of[(r.drive, r.episode, prev)]),
                                    prev_image), qas))
             key += 1
+        if split == "train":
+            for cf in cf_frames:
+                samples.append(_counterfactual_sample(cf, key, Path(out), actors_of, empty))
+                key += 1
     answers = sorted({qa.answer for _, qas in samples for qa in qas})
-    info = {"protocol": "scene", "seed": cfg.seed, "size": cfg.size,
+    info = {"protocol": "scene", "scene_version": SCENE_VERSION, "seed": cfg.seed,
+            "size": cfg.size,
             "prev_offset_s": cfg.prev_offset_s, "config": to_dict(cfg), "sources": sources,
             "families": families_card,
+            **({"counterfactual": scf.card(cf_frames)} if cfg.counterfactual > 0 else {}),
             "label_source": "drive log ground truth: rows (lights, hazards, longitudinal "
                             "action, cause by intervention) and actors tables"}
     return write_dataset(Path(out), samples, info, answers)
+
+
+def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame):
+    """A counterfactual frame (`dataset.scene_counterfactual`) as a training sample with its
+    one question: why the car acts as it does without the cause it had."""
+    from whydrive.dataset.layout import Sample
+
+    r = cf.row
+    aid = cf.actor_id if cf.cause in ("lead_car", "pedestrian", "parked_car") else -1
+    box = None
+    if aid >= 0:
+        a = actors_of.get((r.drive, r.episode, r.frame), empty)
+        seen = a[(a.visible >= VISIBLE_MIN) & (a.visible_px >= VISIBLE_PX_MIN)] if len(a) else a
+        seen = seen[seen.actor == aid] if len(seen) else seen
+        if len(seen):
+            b = seen.iloc[0]
+            box = (float(b.x0), float(b.y0), float(b.x1), float(b.y1))
+    qa = SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
+                 box, sub="cause")
+    return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,
+                   root / cf.prev_image, cf.prev_image), [qa])

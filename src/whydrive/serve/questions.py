@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from whydrive.dataset.scene import LIGHT_AHEAD_M, WHY_VERB, T, template_of
+from whydrive.dataset.scene import LIGHT_AHEAD_M, WHY_VERB, T, cause_question, template_of
 from whydrive.vqa.grounding import Evidence, iou
 from whydrive.vqa.scene_eval import cause_of_answer
 
@@ -36,10 +36,6 @@ _FAMILY_OF_KEY = {"action": "action", "cause": "cause", "exist_ped": "exist",
                   "cf_ped": "counterfactual", "premise": "premise",
                   "unanswerable": "unanswerable"}
 _FAMILY_OF_TEMPLATE = {t: _FAMILY_OF_KEY[k] for k, (a, b) in T.items() for t in (*a, *b)}
-
-
-def cause_question(longitudinal: str) -> str:
-    return T["cause"][0][0].format(v=WHY_VERB[longitudinal])
 
 
 def auto_question(scene: bool, info: dict[str, Any]) -> str:

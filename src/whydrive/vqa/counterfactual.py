@@ -9,7 +9,11 @@ The ego's pose, the camera, the appearance and every other actor stay as they we
 
 `replay_interventions` yields, per asked frame, the original render, each intervention's
 render and the mean absolute difference between the original render and the logged JPEG
-(a replay that drifted from the recording shows up there).
+(a replay that drifted from the recording shows up there). With `relabel` it also asks the
+driver's own policy why the car would act as it does in the world the intervention leaves
+(`agent.causes.causes_of` on the observation with that hazard taken out): the cause of the
+re-rendered frame, by the same definition as the logged one. The scene dataset trains on
+such frames (`dataset.scene`, `BuildConfig.counterfactual`).
 """
 
 from __future__ import annotations
@@ -31,10 +35,12 @@ ACTOR_CAUSES = ("lead_car", "pedestrian", "parked_car")
 @dataclass(frozen=True)
 class Intervention:
     """`remove` an actor (its row in `Actors`) or make a light (its index in
-    `Traffic.lights()`) `green`."""
+    `Traffic.lights()`) `green`; `hazard`, where known, is the cause it takes away (one of
+    `agent.causes.HAZARDS`), which `relabel` needs."""
 
     kind: str
     target: int
+    hazard: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ("remove", "green"):
@@ -45,9 +51,9 @@ class Intervention:
         if actor_id < 0:
             return None
         if cause in LIGHT_CAUSES:
-            return cls("green", actor_id)
+            return cls("green", actor_id, cause)
         if cause in ACTOR_CAUSES:
-            return cls("remove", actor_id)
+            return cls("remove", actor_id, cause)
         return None
 
 
@@ -59,6 +65,29 @@ class Rendered:
     variants: dict[Intervention, np.ndarray]
     logged_diff: float
     """Mean absolute difference (0-255) between `original` and the logged JPEG."""
+    causes: dict[Intervention, tuple[str, int] | None] = dataclasses.field(
+        default_factory=dict)
+    """With `relabel`: per intervention, (cause, its actor id) of the car's action in the
+    world without the hazard; None where the image and the observation would disagree (a
+    pedestrian removed while another one is in the car's path: the observation takes every
+    pedestrian in the path away at once)."""
+
+
+def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config
+                     ) -> tuple[str, int] | None:
+    """Why the driver (`probe`) would act as it does with `iv`'s hazard gone from its
+    observation: (cause, its actor id), or None (`Rendered.causes`)."""
+    from whydrive.agent.causes import HAZARDS, cause_actor, causes_of, remove_hazard
+
+    if iv.hazard not in HAZARDS:
+        raise ValueError(f"intervention {iv} names no hazard; expected one made by "
+                         f"Intervention.for_cause")
+    if iv.hazard == "pedestrian":
+        near = {int(p["id"]) for p in (info.get("pedestrian"), info.get("walker")) if p}
+        if near - {iv.target}:
+            return None
+    c = causes_of(probe, remove_hazard(obs, iv.hazard, env_config), env_config)
+    return c.cause, cause_actor(c.cause, info) if c.cause != iv.hazard else -1
 
 
 def _apply(iv: Intervention | None, actors, lights):
@@ -75,10 +104,11 @@ def _apply(iv: Intervention | None, actors, lights):
     return actors, lights
 
 
-def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]]
-                         ) -> Iterator[Rendered]:
+def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]],
+                         relabel: bool = False) -> Iterator[Rendered]:
     """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
-    traffic drive and render each wanted frame as recorded and under each intervention."""
+    traffic drive and render each wanted frame as recorded and under each intervention;
+    with `relabel`, each intervention's cause too (`Rendered.causes`)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from whydrive.drivelog.frames import FrameReader
     from whydrive.drivelog.record import (
@@ -98,6 +128,10 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
     town = Town.named(cfg.town)
     env = TownDriveEnv(town, _env_config(cfg))
     policy, reset = _make_policy(cfg)(env.config)
+    if relabel:
+        from whydrive.agent.causes import probe_for
+
+        probe = probe_for(policy)
     every = max(1, round(30 / cfg.fps))
     camera = None
     tables = {int(r["episode"]): r for r in log.episodes}
@@ -127,7 +161,9 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                                                      tr.crossings)
                     logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
-                    yield Rendered(k, f, orig, variants, diff)
+                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config)
+                              for iv in frames[f]} if relabel else {}
+                    yield Rendered(k, f, orig, variants, diff, causes)
                     if f >= last:
                         break
                 obs, _, terminated, truncated, info = env.step(policy(obs))

@@ -28,18 +28,13 @@ import numpy as np
 import pandas as pd
 
 from whydrive.agent.causes import CAUSE_MARGIN
-from whydrive.dataset.scene import WHY_VERB, T
+from whydrive.dataset.scene import WHY_VERB, T, cause_question
 from whydrive.vqa.counterfactual import Intervention, replay_interventions
 from whydrive.vqa.explainer import Explainer
 from whydrive.vqa.faithfulness import episode_tables
 from whydrive.vqa.scene_eval import CAUSES, cause_of_answer
 
 ACTION_QUESTION = T["action"][0][0]
-CAUSE_TEMPLATE = T["cause"][0][0]
-
-
-def cause_question(longitudinal: str) -> str:
-    return CAUSE_TEMPLATE.format(v=WHY_VERB[longitudinal])
 
 
 def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> pd.DataFrame:

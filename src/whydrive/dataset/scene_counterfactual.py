@@ -1,0 +1,113 @@
+"""Counterfactual training frames for the scene protocol: the cause taken out of the picture.
+
+An explainer that learnt "stopped at a junction: a red light" answers the same when the
+light turns green, and so fails the counterfactual check of issue 17 (remove the cause, and
+the answer must change). Counterfactual samples (Chen et al. 2020, "Counterfactual Samples
+Synthesizing for Robust VQA") teach the difference: a training frame whose cause is an
+actor or a red light is added again, re-rendered with that actor removed or that light
+green (`vqa.counterfactual`: the drive replayed from its seed, the pose, camera and every
+other actor unchanged), the previous frame too, and asked the cause question. Its answer
+is the cause of the car's action in the world without the hazard, by the same definition
+as the logged one: the driver's own policy asked again with the hazard gone from its
+observation (`vqa.counterfactual.relabelled_cause`), often "nothing is in its way".
+
+Only the training split gets them; they keep the segment of the frame they come from, so
+validation by segment keeps both sides of a pair together.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+COUNTERFACTUAL_CAUSES = ("red_light", "lead_car", "pedestrian", "parked_car")
+
+
+@dataclass(frozen=True)
+class CounterfactualFrame:
+    row: object
+    """The chosen frame's row (a namedtuple of the builder's frame table)."""
+    image: str
+    prev_image: str
+    """Dataset paths (relative to its root) of the re-rendered frame and previous frame."""
+    removed: str
+    cause: str
+    actor_id: int
+
+
+def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator,
+         balanced_take) -> pd.DataFrame:
+    """Up to `n` of the chosen training frames whose cause an intervention can take away,
+    as even over those causes as the drives allow."""
+    ok = chosen[(chosen["split"] == "train") & chosen["cause_asked"].astype(bool)
+                & chosen["cause"].isin(COUNTERFACTUAL_CAUSES)
+                & (chosen["cause_actor_id"] >= 0)]
+    if ok.empty or n <= 0:
+        return ok.iloc[:0]
+    idx = balanced_take(list(ok["cause"]), n, rng)
+    return ok.iloc[idx]
+
+
+def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
+           prev_frames: dict[int, int], progress: bool = False) -> list[CounterfactualFrame]:
+    """Replay each picked frame's episode, render it and its previous frame without the
+    cause, write both as JPEGs under `root/images` and relabel the cause (frames whose
+    relabelling is undefined are left out). `sources` and `prev_frames` (frames back to the
+    previous frame) by drive index."""
+    from PIL import Image
+    from tqdm import tqdm
+
+    from whydrive.drivelog.reader import DriveLog
+    from whydrive.drivelog.record import drive_config_of
+    from whydrive.vqa.counterfactual import Intervention, replay_interventions
+
+    out: list[CounterfactualFrame] = []
+    groups = list(picked.groupby(["drive", "episode"]))
+    for (d, ep), g in tqdm(groups, disable=not progress, desc="counterfactual frames"):
+        path = sources[int(d)]["path"]
+        quality = drive_config_of(DriveLog(path).info, where=f"{path}: meta config").jpeg_quality
+        back = prev_frames[int(d)]
+        wanted: dict[int, list] = {}
+        asks = []
+        for r in g.itertuples():
+            iv = Intervention.for_cause(r.cause, int(r.cause_actor_id))
+            prev = max(0, int(r.frame) - back)
+            for f in (int(r.frame), prev):
+                wanted.setdefault(f, [])
+                if iv not in wanted[f]:
+                    wanted[f].append(iv)
+            asks.append((r, iv, prev))
+        renders, labels = {}, {}
+        for res in replay_interventions(path, {int(ep): wanted}, relabel=True):
+            for iv, img in res.variants.items():
+                renders[(res.frame, iv)] = img
+                labels[(res.frame, iv)] = res.causes.get(iv)
+        for r, iv, prev in asks:
+            label = labels.get((int(r.frame), iv))
+            if label is None or (int(r.frame), iv) not in renders or (prev, iv) not in renders:
+                continue
+            names = []
+            for f in (int(r.frame), prev):
+                name = f"images/{r.town}/cf_d{d}_e{int(ep):06d}_{f:06d}_{iv.hazard}.jpg"
+                dst = root / name
+                if not dst.exists():
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = dst.with_name(dst.name + ".tmp")
+                    Image.fromarray(renders[(f, iv)]).save(tmp, format="JPEG", quality=quality)
+                    os.replace(tmp, dst)
+                names.append(name)
+            out.append(CounterfactualFrame(r, names[0], names[1], iv.hazard, label[0],
+                                           label[1]))
+    return out
+
+
+def card(frames: list[CounterfactualFrame]) -> dict:
+    """What the card says of them: how many, the causes removed, the causes they answer."""
+    return {"frames": len(frames),
+            "removed": dict(sorted(Counter(f.removed for f in frames).items())),
+            "answers": dict(sorted(Counter(f.cause for f in frames).items()))}

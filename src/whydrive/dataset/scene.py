@@ -27,10 +27,9 @@ are as even as the drives allow (each answer gets an equal share, an answer with
 frames all it has, the rest shared out among the others), so that the question alone tells
 nothing beyond its family. A question's kind is its template together with what fills its
 slots: "why is the car reacting to the red light?" and "... to the bend?" are balanced apart.
-The card reports each
-family's answer entropy, majority share and `question_only_ceiling`: the share a model
-reading only the question could get at best (every kind answered with its own most common
-answer), to be within 5 points of the majority share.
+The card reports each family's answer entropy, majority share and `question_only_ceiling`:
+the share a model reading only the question could get at best (each distinct question
+answered with its most common answer), to be within 5 points of the majority share.
 
 Version 2 (`SCENE_VERSION`) took out what the words of version 1 gave away (a question-only
 model beat the majority by 35, 60 and 15 points on cause, premise and distance):

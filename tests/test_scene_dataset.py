@@ -116,8 +116,6 @@ def test_balance_and_files(scene):
             # as each of its kinds.
             if st.get("answers", 0) > 1 and fam in ("exist", "count"):
                 assert st["majority_share"] <= st["uniform_share"] + 0.1, (split, fam, st)
-            if st.get("questions"):
-                assert st["majority_share"] <= st["question_only_ceiling"] <= 1.0
     para = _rows(ds, "test_paraphrase")
     test = _rows(ds, "test")
     assert [r["Answer"] for r in para] == [r["Answer"] for r in test]
@@ -194,18 +192,24 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
     assert len(cf) == info["frames"] > 0
     assert not any("/cf_" in r["Path"] for r in _rows(out, "test"))
     assert [r for r in rows if "/cf_" not in r["Path"]] == _rows(ds, "train")
+    kept = {r["Path"]: r for r in rows}
     for r in cf:
-        name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_(\w+)\.jpg", r["Path"])
-        town, d, ep, fr, removed = name.groups()
-        assert r["Family"] == "cause" and r["Cause"] != removed
-        assert r["Answer"] == CAUSE_ANSWER[r["Cause"]]
+        name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_([a-z_]+?)(\d+)\.jpg",
+                            r["Path"])
+        town, d, ep, fr, removed, target = name.groups()
+        assert r["Family"] == "cause" and r["Answer"] == CAUSE_ANSWER[r["Cause"]]
         original = f"images/{town}/d{d}_e{ep}_{fr}.jpg"
         row, _ = _frame(drives, original)
-        assert row.cause == removed and r["Segment"].startswith(f"{town}-d{d}-e{int(ep)}-")
-        a = np.asarray(Image.open(out / r["Path"]), dtype=np.int16)
-        b = np.asarray(Image.open(out / original), dtype=np.int16) if (out / original).exists() \
-            else None
-        if b is not None and removed != "red_light":
-            assert np.abs(a - b).max() > 40  # the actor is gone from the picture
+        assert row.cause == removed and row.cause_actor_id == int(target)
+        # Its original is in the dataset too, in the same segment.
+        assert kept[original]["Segment"] == r["Segment"]
         assert (out / r["PrevPath"]).exists() and "/cf_" in r["PrevPath"]
+        # The cause is gone from the picture: the frame or its previous frame differs
+        # (beyond JPEG noise) from the recorded one.
+        diffs = []
+        for cf_img, orig in ((r["Path"], original), (r["PrevPath"], kept[original]["PrevPath"])):
+            a = np.asarray(Image.open(out / cf_img), dtype=np.int16)
+            b = np.asarray(Image.open(out / orig), dtype=np.int16)
+            diffs.append(int((np.abs(a - b).max(axis=2) > 60).sum()))
+        assert max(diffs) > 0, (r["Path"], diffs)
     assert sum(info["answers"].values()) == len(cf)

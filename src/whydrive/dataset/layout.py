@@ -279,7 +279,7 @@ def _write_card(root: Path, card: dict, info: dict, by_split) -> None:
                                  f"{st['majority_share']} | {st['uniform_share']} | "
                                  f"{st.get('question_only_ceiling', '')} |")
         lines += ["", "The question-only ceiling is the most a model reading only the question "
-                  "could answer right (each question kind with its most common answer)."]
+                  "could answer right (each distinct question with its most common answer)."]
     lines += ["", "![examples](examples.png)", ""]
     (root / "card.md").write_text("\n".join(lines))
     _examples_png(root, by_split)

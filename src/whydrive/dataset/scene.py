@@ -44,8 +44,8 @@ model beat the majority by 35, 60 and 15 points on cause, premise and distance):
   "The stop line is ..."); both now answer from one set of bins.
 
 `BuildConfig.counterfactual` adds training frames re-rendered without their cause, asked
-the cause question again (`dataset.scene_counterfactual`); they are outside the balancing
-and the card counts them apart.
+the cause question again (`dataset.scene_counterfactual`); they are outside the balancing,
+and the dataset's info (`meta/info.json`, "counterfactual") counts them apart.
 """
 
 from __future__ import annotations
@@ -308,7 +308,7 @@ def _patterns() -> list:
         for t in (*train, *para):
             rx = re.escape(t).replace(r"\{v\}", "(.+?)").replace(r"\{c\}", "(.+?)")
             out.append((re.compile(rx), t))
-    # The most literal template first: "Why is the car {v} for {c}?" before "... {v}?".
+    # The most literal template first: "How come the car is {v} for {c}?" before "... {v}?".
     return sorted(out, key=lambda p: -len(p[1].replace("{v}", "").replace("{c}", "")))
 
 
@@ -486,8 +486,9 @@ def build_scene_dataset(drives, out, cfg) -> dict:
                        for sub in subs}
             answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
             if len(subs) > 1 and not set.intersection(*answer_sets):
-                # Kinds with answers of their own ("the car ahead is ..." and "the stop line
-                # is ..."): as many of each, so that the family is as even as each kind.
+                # Kinds with answers of their own (none since protocol version 2, whose
+                # distance kinds share their bins): as many of each, so that the family is
+                # as even as each kind.
                 budgets = dict.fromkeys(subs, min(budgets.values()))
             kept = []
             for sub in subs:
@@ -504,7 +505,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
     if cfg.counterfactual > 0:
         from whydrive.dataset import scene_counterfactual as scf
 
-        picked = scf.pick(chosen, cfg.counterfactual, rng, balanced_take)
+        picked = scf.pick(chosen[chosen.index.isin(keep)], cfg.counterfactual, rng,
+                          balanced_take)
         back = {src["index"]: prev_offset_frames(src["fps"], cfg.prev_offset_s)
                 for src in sources}
         cf_frames = scf.render(picked, {src["index"]: src for src in sources}, Path(out),

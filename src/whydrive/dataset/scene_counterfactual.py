@@ -11,8 +11,8 @@ is the cause of the car's action in the world without the hazard, by the same de
 as the logged one: the driver's own policy asked again with the hazard gone from its
 observation (`vqa.counterfactual.relabelled_cause`), often "nothing is in its way".
 
-Only the training split gets them; they keep the segment of the frame they come from, so
-validation by segment keeps both sides of a pair together.
+Only the training split gets them, drawn from the frames it keeps; they keep the segment of
+the frame they come from, so validation by segment keeps both sides of a pair together.
 """
 
 from __future__ import annotations
@@ -42,8 +42,10 @@ class CounterfactualFrame:
 
 def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator,
          balanced_take) -> pd.DataFrame:
-    """Up to `n` of the chosen training frames whose cause an intervention can take away,
-    as even over those causes as the drives allow."""
+    """Up to `n` of the training frames (`chosen`: those the dataset keeps) whose cause an
+    intervention can take away, as even over those causes as the drives allow. Fewer come
+    out of `render`, which leaves out frames whose relabelling is undefined or whose
+    picture the intervention does not change."""
     ok = chosen[(chosen["split"] == "train") & chosen["cause_asked"].astype(bool)
                 & chosen["cause"].isin(COUNTERFACTUAL_CAUSES)
                 & (chosen["cause_actor_id"] >= 0)]
@@ -56,9 +58,10 @@ def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator,
 def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
            prev_frames: dict[int, int], progress: bool = False) -> list[CounterfactualFrame]:
     """Replay each picked frame's episode, render it and its previous frame without the
-    cause, write both as JPEGs under `root/images` and relabel the cause (frames whose
-    relabelling is undefined are left out). `sources` and `prev_frames` (frames back to the
-    previous frame) by drive index."""
+    cause, write both as JPEGs under `root/images` and relabel the cause. Left out: frames
+    whose relabelling is undefined (`vqa.counterfactual.relabelled_cause`) and those whose
+    picture (the frame and its previous frame) the intervention leaves unchanged. `sources`
+    and `prev_frames` (frames back to the previous frame) by drive index."""
     from PIL import Image
     from tqdm import tqdm
 
@@ -82,18 +85,24 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                 if iv not in wanted[f]:
                     wanted[f].append(iv)
             asks.append((r, iv, prev))
-        renders, labels = {}, {}
+        renders, labels, changed = {}, {}, {}
         for res in replay_interventions(path, {int(ep): wanted}, relabel=True):
             for iv, img in res.variants.items():
                 renders[(res.frame, iv)] = img
                 labels[(res.frame, iv)] = res.causes.get(iv)
+                changed[(res.frame, iv)] = bool((img != res.original).any())
         for r, iv, prev in asks:
             label = labels.get((int(r.frame), iv))
             if label is None or (int(r.frame), iv) not in renders or (prev, iv) not in renders:
                 continue
+            if not (changed[(int(r.frame), iv)] or changed[(prev, iv)]):
+                # The cause is not in the picture (a light's head above the frame at the
+                # stop line): the same image would get another answer.
+                continue
             names = []
             for f in (int(r.frame), prev):
-                name = f"images/{r.town}/cf_d{d}_e{int(ep):06d}_{f:06d}_{iv.hazard}.jpg"
+                name = (f"images/{r.town}/cf_d{d}_e{int(ep):06d}_{f:06d}_{iv.hazard}"
+                        f"{iv.target}.jpg")
                 dst = root / name
                 if not dst.exists():
                     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -68,15 +68,37 @@ class Rendered:
     causes: dict[Intervention, tuple[str, int] | None] = dataclasses.field(
         default_factory=dict)
     """With `relabel`: per intervention, (cause, its actor id) of the car's action in the
-    world without the hazard; None where the image and the observation would disagree (a
-    pedestrian removed while another one is in the car's path: the observation takes every
-    pedestrian in the path away at once)."""
+    world without the hazard; None where the image and the observation would disagree
+    (`relabelled_cause`)."""
 
 
-def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config
-                     ) -> tuple[str, int] | None:
+PATH_HALF_WIDTH_M = 2.5
+"""Another actor of the removed kind whose centre is this close to the ego's heading line,
+ahead and within the hazard's range, would take the removed one's place in the world; the
+observation with the hazard removed has none."""
+
+
+def _another_in_path(actors, info: dict, iv: Intervention) -> bool:
+    from whydrive.env.hazards import LEAD_RANGE_M, PARKED_RANGE_M
+
+    kind, reach = {"lead_car": ("car", LEAD_RANGE_M),
+                   "parked_car": ("parked_car", PARKED_RANGE_M)}[iv.hazard]
+    c, s = np.cos(info["yaw"]), np.sin(info["yaw"])
+    dx, dy = actors.x - info["x"], actors.y - info["y"]
+    ahead, side = c * dx + s * dy, -s * dx + c * dy
+    near = (actors.mask(kind) & np.asarray(actors.active, dtype=bool) & (ahead > 0)
+            & (ahead < reach) & (np.abs(side) < PATH_HALF_WIDTH_M))
+    near[iv.target] = False
+    return bool(near.any())
+
+
+def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config,
+                     actors=None) -> tuple[str, int] | None:
     """Why the driver (`probe`) would act as it does with `iv`'s hazard gone from its
-    observation: (cause, its actor id), or None (`Rendered.causes`)."""
+    observation: (cause, its actor id). None where the picture and that observation would
+    disagree: the observation takes every pedestrian in the path away at once, and has no
+    car in place of a removed lead (or parked) car, while the picture keeps another
+    pedestrian in the path, or the next car of a queue (`actors`, the scene's actors)."""
     from whydrive.agent.causes import HAZARDS, cause_actor, causes_of, remove_hazard
 
     if iv.hazard not in HAZARDS:
@@ -86,8 +108,11 @@ def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_c
         near = {int(p["id"]) for p in (info.get("pedestrian"), info.get("walker")) if p}
         if near - {iv.target}:
             return None
+    if iv.hazard in ("lead_car", "parked_car") and actors is not None and \
+            _another_in_path(actors, info, iv):
+        return None
     c = causes_of(probe, remove_hazard(obs, iv.hazard, env_config), env_config)
-    return c.cause, cause_actor(c.cause, info) if c.cause != iv.hazard else -1
+    return c.cause, cause_actor(c.cause, info)
 
 
 def _apply(iv: Intervention | None, actors, lights):
@@ -161,7 +186,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                                                      tr.crossings)
                     logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
-                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config)
+                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config, actors)
                               for iv in frames[f]} if relabel else {}
                     yield Rendered(k, f, orig, variants, diff, causes)
                     if f >= last:

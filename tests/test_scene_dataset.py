@@ -24,9 +24,9 @@ from whydrive.dataset.scene import (
     VISIBLE_PX_MIN,
     cause_question,
     distance_answer,
-    question_only_ceiling,
     questions,
 )
+from whydrive.dataset.scene_build import question_only_ceiling
 from whydrive.drivelog.reader import DriveLog
 from whydrive.drivelog.record import DriveConfig, record_drives
 

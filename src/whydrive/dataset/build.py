@@ -248,7 +248,7 @@ def _even(n: int, k: int) -> list[int]:
 def build_dataset(drives: list[str | Path], out: str | Path, cfg: BuildConfig) -> dict:
     """Build a dataset from drive logs; returns the dataset card (counts)."""
     if cfg.protocol == "scene":
-        from whydrive.dataset.scene import build_scene_dataset
+        from whydrive.dataset.scene_build import build_scene_dataset
 
         return build_scene_dataset(drives, out, cfg)
     if cfg.protocol not in PROTOCOLS:

@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from whydrive.dataset.scene_build import balanced_take
+
 COUNTERFACTUAL_CAUSES = ("red_light", "lead_car", "pedestrian", "parked_car")
 
 
@@ -40,8 +42,7 @@ class CounterfactualFrame:
     actor_id: int
 
 
-def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator,
-         balanced_take) -> pd.DataFrame:
+def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
     """Up to `n` of the training frames (`chosen`: those the dataset keeps) whose cause an
     intervention can take away, as even over those causes as the drives allow. Fewer come
     out of `render`, which leaves out frames whose relabelling is undefined or whose
@@ -86,7 +87,8 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                     wanted[f].append(iv)
             asks.append((r, iv, prev))
         renders, labels, changed = {}, {}, {}
-        for res in replay_interventions(path, {int(ep): wanted}, relabel=True):
+        asked = {(int(ep), int(r.frame)) for r, _, _ in asks}
+        for res in replay_interventions(path, {int(ep): wanted}, relabel=asked):
             for iv, img in res.variants.items():
                 renders[(res.frame, iv)] = img
                 labels[(res.frame, iv)] = res.causes.get(iv)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,10 +130,11 @@ def _apply(iv: Intervention | None, actors, lights):
 
 
 def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]],
-                         relabel: bool = False) -> Iterator[Rendered]:
+                         relabel: Collection[tuple[int, int]] = ()) -> Iterator[Rendered]:
     """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
     traffic drive and render each wanted frame as recorded and under each intervention;
-    with `relabel`, each intervention's cause too (`Rendered.causes`)."""
+    at the (episode, frame) pairs in `relabel`, each intervention's cause too
+    (`Rendered.causes`)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from whydrive.drivelog.frames import FrameReader
     from whydrive.drivelog.record import (
@@ -187,7 +188,7 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                     logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
                     causes = {iv: relabelled_cause(probe, obs, info, iv, env.config, actors)
-                              for iv in frames[f]} if relabel else {}
+                              for iv in frames[f]} if (k, f) in relabel else {}
                     yield Rendered(k, f, orig, variants, diff, causes)
                     if f >= last:
                         break

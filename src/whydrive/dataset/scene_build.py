@@ -1,0 +1,263 @@
+"""Building a scene-protocol dataset (`dataset build --protocol scene`): frames drawn from
+traffic drives, every family's questions asked (`dataset.scene`), balanced per family, kind
+and split, and the counterfactual frames added (`dataset.scene_counterfactual`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+
+from whydrive.dataset.scene import (
+    CAUSE_ANSWER,
+    FAMILIES,
+    SCENE_VERSION,
+    VISIBLE_MIN,
+    VISIBLE_PX_MIN,
+    SceneQA,
+    _pick,
+    questions,
+    scene_graph,
+)
+
+
+def balanced_take(answers: list[str], budget: int, rng: np.random.Generator) -> list[int]:
+    """Indices of `answers` (one per candidate) to keep: `budget` in all, the answers as even
+    as their counts allow (water-filling), chosen at random within each answer."""
+    by: dict[str, list[int]] = {}
+    for i, a in enumerate(answers):
+        by.setdefault(a, []).append(i)
+    keys = sorted(by, key=lambda a: (len(by[a]), a))
+    left, out = min(budget, len(answers)), []
+    for n, a in enumerate(keys):
+        share = left // (len(keys) - n)
+        take = min(share, len(by[a]))
+        idx = by[a]
+        out.extend(idx[j] for j in rng.choice(len(idx), size=take, replace=False))
+        left -= take
+    return sorted(out)
+
+
+def entropy_and_majority(answers: list[str]) -> dict:
+    c = Counter(answers)
+    n = sum(c.values())
+    if not n:
+        return {"questions": 0}
+    p = np.array(list(c.values())) / n
+    k = len(c)
+    return {"questions": n, "answers": k, "entropy_bits": round(float(-(p * np.log2(p)).sum()),
+                                                                3),
+            "max_entropy_bits": round(math.log2(k), 3) if k > 1 else 0.0,
+            "majority": c.most_common(1)[0][0], "majority_share": round(float(p.max()), 4),
+            "uniform_share": round(1 / k, 4)}
+
+
+def question_only_ceiling(qas: list[SceneQA]) -> float:
+    """The best share of `qas` that any model reading only the question could answer
+    right: each distinct question answered with its most common answer among them. An
+    upper bound for every question-only model on these very questions."""
+    by: dict[str, Counter] = {}
+    for qa in qas:
+        by.setdefault(qa.question, Counter())[qa.answer] += 1
+    n = sum(sum(c.values()) for c in by.values())
+    return round(sum(c.most_common(1)[0][1] for c in by.values()) / n, 4) if n else 0.0
+
+
+CAUSE_FRAME_SHARE = 0.4
+"""Share of the frames drawn from those that ask for a cause (at most all there are)."""
+QUESTIONS_PER_FRAME = 9.0
+"""`size` frames give about this many questions each (the families' budgets)."""
+
+
+def _budget(answers: list[str], target: int) -> int:
+    """The largest number of questions, at most `target`, whose balanced take leaves the
+    family's majority share within 5 points of 1/k (as far as the counts allow)."""
+    k = len(set(answers))
+    if k <= 1:
+        return min(target, len(answers))
+    b = min(target, len(answers))
+    counts = sorted(Counter(answers).values())
+    floor = k * counts[0]
+    while b > floor:
+        # The water-filling's largest share at budget b.
+        left, share = b, 0
+        for n, c in enumerate(counts):
+            share = left // (k - n)
+            left -= min(share, c)
+        if share / b <= 1 / k + 0.05:
+            return b
+        b = max(floor, int(b * 0.9))
+    return b
+
+
+def build_scene_dataset(drives, out, cfg) -> dict:
+    """`dataset build --protocol scene`: frames of traffic drives, questions of every
+    family, balanced per family and split (module docstring). `cfg.size` is the number of
+    frames drawn before balancing ("paper" is refused)."""
+    from pathlib import Path
+
+    from whydrive.config import to_dict
+    from whydrive.dataset.build import _split_episodes, load_frames, prev_offset_frames, segments
+    from whydrive.dataset.layout import Sample, write_dataset
+    from whydrive.drivelog.reader import DriveLog
+
+    try:
+        size = int(cfg.size)
+    except ValueError:
+        raise ValueError(f"size is {cfg.size!r}, expected a number of frames (the scene "
+                         f"protocol has no paper split)") from None
+    frames, sources = load_frames(drives)
+    if "light_state" not in frames.columns or frames["light_state"].isna().any():
+        bad = [s["path"] for s in sources
+               if "light_state" not in DriveLog(s["path"]).frames().columns]
+        raise ValueError(f"{bad[0] if bad else drives[0]}: recorded without traffic; the scene "
+                         f"protocol needs drives recorded with `whydrive drive --traffic "
+                         f"light|busy`")
+    rng = np.random.default_rng(cfg.seed)
+    df = segments(frames, cfg.safety_margin_s, 0.0)
+    df["pool"] = _split_episodes(df, cfg, rng)
+    safe = df[df["safe"] & df["pool"].isin(["train", "test"])].reset_index(drop=True)
+    # Frames: `size` in all, the test share from the test pool.
+    n_test = round(size * cfg.test_episode_fraction)
+    picked = []
+    for split, n in (("train", size - n_test), ("test", n_test)):
+        pool = safe[safe["pool"] == split]
+        if len(pool) < n:
+            raise ValueError(f"only {len(pool)} safe {split} frames in the drives, {n} needed: "
+                             f"record more routes or ask for a smaller --size")
+        # A share from the frames that ask for a cause (the car stops, slows or starts),
+        # rarer than cruising, spread over the causes as evenly as the drives allow (most
+        # waiting is at red lights: drawn uniformly, the cause family's balance would then
+        # keep a few hundred of thousands); the rest uniformly.
+        asked = np.flatnonzero(pool["cause_asked"].to_numpy())
+        n_asked = min(len(asked), round(n * CAUSE_FRAME_SHARE))
+        causes = pool["cause"].to_numpy()[asked]
+        first = asked[balanced_take(list(causes), n_asked, rng)]
+        rest = np.setdiff1d(np.arange(len(pool)), first)
+        second = rng.choice(rest, size=n - n_asked, replace=False)
+        picked.append(pool.iloc[np.sort(np.concatenate([first, second]))].assign(split=split))
+    chosen = pd.concat(picked, ignore_index=True)
+    # The actors each chosen frame shows.
+    actors_of: dict[tuple[int, int], pd.DataFrame] = {}
+    for i, src in enumerate(sources):
+        log = DriveLog(src["path"])
+        eps = set(chosen.loc[chosen["drive"] == i, "episode"])
+        for ep in sorted(eps):
+            a = log.actors(ep)
+            for f, g in a.groupby("frame"):
+                actors_of[(i, ep, int(f))] = g
+    empty = pd.DataFrame(columns=["visible", "visible_px"])
+    fps_of = {src["index"]: src["fps"] for src in sources}
+    source_of = {(d, e, f): s for d, e, f, s in
+                 zip(frames["drive"], frames["episode"], frames["frame"], frames["source"],
+                     strict=True)}
+    per_split: dict[str, dict[str, list[tuple[int, SceneQA]]]] = {}
+    graphs = []
+    for j, r in enumerate(chosen.itertuples()):
+        g = scene_graph(r, actors_of.get((r.drive, r.episode, r.frame), empty))
+        graphs.append(g)
+        fam = questions(g, j)
+        for f, qas in fam.items():
+            for qa in qas:
+                per_split.setdefault(r.split, {}).setdefault(f, []).append((j, qa))
+    keep: dict[int, list[SceneQA]] = {}
+    families_card: dict[str, dict] = {}
+    target = round(size * QUESTIONS_PER_FRAME / len(FAMILIES))
+    for split in ("train", "test"):
+        families_card[split] = {}
+        for f in FAMILIES:
+            cands = per_split.get(split, {}).get(f, [])
+            share = target if split == "train" else round(target * cfg.test_episode_fraction
+                                                         / (1 - cfg.test_episode_fraction))
+            subs = sorted({qa.sub for _, qa in cands})
+            parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
+            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs))
+                       for sub in subs}
+            answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
+            if len(subs) > 1 and not set.intersection(*answer_sets):
+                # Kinds with answers of their own (none since protocol version 2, whose
+                # distance kinds share their bins): as many of each, so that the family is
+                # as even as each kind.
+                budgets = dict.fromkeys(subs, min(budgets.values()))
+            kept = []
+            for sub in subs:
+                answers = [qa.answer for _, qa in parts[sub]]
+                for i in balanced_take(answers, budgets[sub], rng):
+                    kept.append(parts[sub][i])
+            for j, qa in kept:
+                keep.setdefault(j, []).append(qa)
+            families_card[split][f] = entropy_and_majority([qa.answer for _, qa in kept])
+            if kept:
+                families_card[split][f]["question_only_ceiling"] = question_only_ceiling(
+                    [qa for _, qa in kept])
+    cf_frames = []
+    if cfg.counterfactual > 0:
+        from whydrive.dataset import scene_counterfactual as scf
+
+        picked = scf.pick(chosen[chosen.index.isin(keep)], cfg.counterfactual, rng)
+        back = {src["index"]: prev_offset_frames(src["fps"], cfg.prev_offset_s)
+                for src in sources}
+        cf_frames = scf.render(picked, {src["index"]: src for src in sources}, Path(out),
+                               back, progress=True)
+    samples = []
+    key = 0
+    splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
+                                                    if cfg.paraphrase else [])
+    for split, para in splits:
+        base = "test" if split == "test_paraphrase" else split
+        for j, r in enumerate(chosen.itertuples()):
+            if r.split != base or j not in keep:
+                continue
+            qas = keep[j]
+            if para:
+                # The same frames and answers, asked with the held-out templates.
+                fam = questions(graphs[j], j, paraphrase=True)
+                # Matched by kind too: "is there a car ahead?" and "is there a pedestrian on
+                # the road?" can both be "No.".
+                alt = {(qa.family, qa.sub, qa.answer): qa for qas2 in fam.values()
+                       for qa in qas2}
+                qas = [alt.get((qa.family, qa.sub, qa.answer), qa) for qa in qas]
+            image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg"
+            prev = max(0, r.frame - prev_offset_frames(fps_of[r.drive], cfg.prev_offset_s))
+            prev_image = f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{prev:06d}.jpg"
+            samples.append((Sample(split, Path(r.source), image, r.town, r.maneuver,
+                                   r.segment, key, Path(source_of[(r.drive, r.episode, prev)]),
+                                   prev_image), qas))
+            key += 1
+        if split == "train":
+            for cf in cf_frames:
+                samples.append(_counterfactual_sample(cf, key, Path(out), actors_of, empty))
+                key += 1
+    answers = sorted({qa.answer for _, qas in samples for qa in qas})
+    info = {"protocol": "scene", "scene_version": SCENE_VERSION, "seed": cfg.seed,
+            "size": cfg.size,
+            "prev_offset_s": cfg.prev_offset_s, "config": to_dict(cfg), "sources": sources,
+            "families": families_card,
+            **({"counterfactual": scf.card(cf_frames)} if cfg.counterfactual > 0 else {}),
+            "label_source": "drive log ground truth: rows (lights, hazards, longitudinal "
+                            "action, cause by intervention) and actors tables"}
+    return write_dataset(Path(out), samples, info, answers)
+
+
+def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame):
+    """A counterfactual frame (`dataset.scene_counterfactual`) as a training sample with its
+    one question: why the car acts as it does without the cause it had."""
+    from whydrive.dataset.layout import Sample
+
+    r = cf.row
+    aid = cf.actor_id if cf.cause in ("lead_car", "pedestrian", "parked_car") else -1
+    box = None
+    if aid >= 0:
+        a = actors_of.get((r.drive, r.episode, r.frame), empty)
+        seen = a[(a.visible >= VISIBLE_MIN) & (a.visible_px >= VISIBLE_PX_MIN)] if len(a) else a
+        seen = seen[seen.actor == aid] if len(seen) else seen
+        if len(seen):
+            b = seen.iloc[0]
+            box = (float(b.x0), float(b.y0), float(b.x1), float(b.y1))
+    qa = SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
+                 box, sub="cause")
+    return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,
+                   root / cf.prev_image, cf.prev_image), [qa])

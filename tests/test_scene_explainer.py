@@ -264,3 +264,58 @@ def test_committed_scene_explainer_loads_points_and_refuses(scene):
     top = [ex.answers[i] for i in p.argmax(1)]
     assert top[0] in ("Yes.", "No.") and top[1] == REFUSAL
     assert ev[0].heat.shape == tuple(ex.geometry.grid_hw)
+
+
+def test_fine_cells_keep_the_stride_16_grid_and_point_on_it(scene, tmp_path):
+    """`efficientnet-lite0+s16`: the stride-16 block rides in the cached grid, unpacked
+    exactly; a model on it attends and points over four times the cells, through training,
+    ONNX Runtime and the explainer alike."""
+    import torch
+
+    from whydrive.vqa.encoders import make_image_encoder, pack_fine, unpack_fine
+    from whydrive.vqa.explainer import Explainer
+    from whydrive.vqa.onnx_encoder import make_runtime_head, make_runtime_image_encoder
+    from whydrive.vqa.train import config_for, load_checkpoint, train_config_for, train_vqa
+
+    coarse, fine = torch.randn(2, 5, 3, 4), torch.randn(2, 3, 6, 8)
+    c2, f2 = unpack_fine(pack_fine(coarse, fine), 5)
+    assert torch.equal(c2, coarse) and torch.equal(f2, fine)
+
+    _, ds, _ = scene
+    it = next(i for i in read_split(ds, "test") if i.box is not None)
+    frame = load_rgb(ds / it.image)
+    plain = make_image_encoder("efficientnet-lite0", (128, 224), crop_top=0.2)
+    enc = make_image_encoder("efficientnet-lite0+s16", (128, 224), crop_top=0.2)
+    seen = {}
+    hook = enc.net._blocks[enc.fine_block].register_forward_hook(
+        lambda m, i, o: seen.update(fine=o))
+    _, g = enc.encode([frame])
+    hook.remove()
+    c, f = unpack_fine(g)
+    assert g.shape == (1, 1280 + 4 * 112, 4, 7) and f.shape == (1, 112, 8, 14)
+    assert torch.equal(f, seen["fine"]) and torch.allclose(c, plain.encode([frame])[1])
+    _, g_onnx = make_runtime_image_encoder("efficientnet-lite0+s16", (128, 224),
+                                           crop_top=0.2, runtime="onnx").encode([frame])
+    assert (g_onnx - g).abs().max() < 1e-3
+    with pytest.raises(ValueError, match="multiple of 32"):
+        make_image_encoder("efficientnet-lite0+s16", (120, 224))
+
+    out = tmp_path / "fine"
+    with one_torch_thread():
+        train_vqa(ds, out, config_for("strong", ds, input_hw=(128, 224),
+                                      image_encoder="efficientnet-lite0+s16"),
+                  train_config_for("strong", ds, epochs=2, lr=2e-3, batch_size=32,
+                                   select="accuracy"), progress=False)
+    model, ckpt = load_checkpoint(out)
+    assert ckpt["grid_hw"] == [4, 7] and model.cfg.pointer_hw((4, 7)) == (8, 14)
+    ex = Explainer(out)
+    assert ex.geometry.grid_hw == (8, 14)
+    prev = load_rgb(ds / it.prev_image)
+    p, ev = ex.answer([frame], [it.question], [prev])
+    assert ev[0].heat.shape == (8, 14) and ev[0].heat.sum() == pytest.approx(1.0, abs=1e-4)
+    # The answer head exports with the packed grid as its input and answers as torch does.
+    model.eval()
+    head = make_runtime_head(model, (1280 + 448, 4, 7), runtime="onnx")
+    b = {"qvec": torch.nn.functional.normalize(torch.randn(2, 384), dim=1),
+         "grid": 6 * torch.rand(2, 1728, 4, 7), "prev_grid": 6 * torch.rand(2, 1728, 4, 7)}
+    assert (head(b) - model(b)).abs().max() < 1e-4

@@ -32,7 +32,8 @@ def _torch_setup() -> None:
 
 
 MODEL_KINDS = ("paper", "strong")
-IMAGE_ENCODERS = ("efficientnet-lite2", "efficientnet-lite0", "vgg19")
+IMAGE_ENCODERS = ("efficientnet-lite2", "efficientnet-lite0", "efficientnet-lite2+s16",
+                  "efficientnet-lite0+s16", "vgg19")
 MIN_INPUT_SIDE = 32
 """The image encoders' stride: a smaller input gives no grid cell."""
 
@@ -51,7 +52,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                          "strong on a scene dataset 12, else 60)"),
               image_encoder: str = typer.Option(None, "--image-encoder",
                                                 help="efficientnet-lite0 (strong's default), "
-                                                     "efficientnet-lite2 (paper's) or vgg19"),
+                                                     "efficientnet-lite2 (paper's), either "
+                                                     "with +s16 (strong: attention and "
+                                                     "pointer on the stride-16 grid) or "
+                                                     "vgg19"),
               vgg_weights: Path = typer.Option(None, "--vgg-weights",
                                                help="local torchvision vgg19 state dict"),
               image_swap: float = typer.Option(
@@ -61,8 +65,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               lr: float = typer.Option(None, "--lr", help="Adam learning rate (default: "
                                        "strong 3e-4, paper 1e-3)"),
               patience: int = typer.Option(None, "--patience", help="epochs without a better "
-                                           "validation loss before stopping (default: strong "
+                                           "validation score before stopping (default: strong "
                                            "2, paper 8)"),
+              select: str = typer.Option(None, "--select", help="validation score that picks "
+                                         "the epoch kept: loss (default) or accuracy"),
               crop_top: float = typer.Option(None, "--crop-top", help="share of the frame's "
                                              "height cut off the top before the encoder "
                                              "(default: strong 0.4, paper 0)"),
@@ -91,6 +97,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
     if patience is not None:
         _at_least("--patience", patience, 0)
+    if select is not None:
+        _choice("--select", select, ("loss", "accuracy"))
     if image_swap is not None:
         _within("--image-swap", image_swap, 0.0, 1.0)
     if point_weight is not None and not 0 <= point_weight <= 100:
@@ -126,7 +134,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             ckpt = train_vqa(data, out, config_for(model, data, **kw),
                              train_config_for(model, data, split=split, seed=seed,
                                               epochs=epochs, members=members, lr=lr,
-                                              patience=patience, image_swap=image_swap,
+                                              patience=patience, select=select,
+                                              image_swap=image_swap,
                                               point_weight=point_weight,
                                               augment=augment))
         except ValueError as e:

@@ -29,6 +29,30 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32) * 255.0
 
 IMAGE_EXPECTED = "expected a JPEG or PNG RGB image"
 
+LITE_CHANNELS = 1280
+"""Channels of EfficientNet-Lite's last conv layer (the stride-32 grid), every variant."""
+FINE_SUFFIX = "+s16"
+"""An EfficientNet-Lite encoder named with this suffix (`efficientnet-lite0+s16`) also keeps
+its last stride-16 block, packed into the stride-32 grid (`pack_fine`)."""
+
+
+def pack_fine(coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+    """(B, C, h, w) stride-32 grid and (B, F, 2h, 2w) stride-16 grid -> (B, C + 4F, h, w):
+    each 2x2 block of fine cells becomes 4F channels of its coarse cell (space to depth), so
+    the feature cache, the ONNX graph and the batcher keep one grid tensor per frame."""
+    b, f, h2, w2 = fine.shape
+    x = fine.reshape(b, f, h2 // 2, 2, w2 // 2, 2).permute(0, 1, 3, 5, 2, 4)
+    return torch.cat([coarse, x.reshape(b, 4 * f, h2 // 2, w2 // 2)], dim=1)
+
+
+def unpack_fine(grid: torch.Tensor, coarse_channels: int = LITE_CHANNELS
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`pack_fine`'s inverse: (coarse (B, C, h, w), fine (B, F, 2h, 2w))."""
+    b, c, h, w = grid.shape
+    f = (c - coarse_channels) // 4
+    x = grid[:, coarse_channels:].reshape(b, f, 2, 2, h, w).permute(0, 1, 4, 2, 5, 3)
+    return grid[:, :coarse_channels], x.reshape(b, f, 2 * h, 2 * w)
+
 
 def load_rgb(path: str | os.PathLike) -> np.ndarray:
     """An image file as (H, W, 3) uint8 RGB, any size; grayscale, palette and alpha images
@@ -91,9 +115,13 @@ class ImageEncoder(nn.Module):
 
 class EfficientNetLiteEncoder(ImageEncoder):
     """EfficientNet-Lite0 or Lite2 with ImageNet weights; the last conv layer's 1280-channel
-    grid (stride 32), and its average as the pooled vector."""
+    grid (stride 32), and its average as the pooled vector. With `fine` the last stride-16
+    block's output rides along, packed into the same grid (`pack_fine`): a pedestrian or a
+    light's head is often smaller than one stride-32 cell, and a pointer at stride 16 can
+    land inside its box."""
 
-    def __init__(self, variant: str = "lite2", input_hw: tuple[int, int] = (192, 256)) -> None:
+    def __init__(self, variant: str = "lite2", input_hw: tuple[int, int] = (192, 256),
+                 fine: bool = False) -> None:
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -112,12 +140,30 @@ class EfficientNetLiteEncoder(ImageEncoder):
         self.net = net.eval().to(memory_format=torch.channels_last)
         for p in self.net.parameters():
             p.requires_grad_(False)
-        self.name = f"efficientnet-{variant}"
-        self.channels = 1280
+        self.name = f"efficientnet-{variant}" + (FINE_SUFFIX if fine else "")
         self.input_hw = tuple(input_hw)
+        self.fine_block = -1
+        self.channels = LITE_CHANNELS
+        if fine:
+            if any(s % 32 for s in self.input_hw):
+                raise ValueError(f"input size is {self.input_hw[0]}x{self.input_hw[1]}; the "
+                                 f"stride-16 grid needs each side a multiple of 32")
+            strides = [np.ravel(b._block_args.stride)[0] for b in self.net._blocks]
+            total = 2 * np.cumprod(strides)  # the stem has stride 2
+            self.fine_block = int(np.nonzero(total == 16)[0][-1])
+            self.channels += 4 * self.net._blocks[self.fine_block]._block_args.output_filters
 
     def grid(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.extract_features(x)
+        if self.fine_block < 0:
+            return self.net.extract_features(x)
+        n = self.net
+        x = n._swish(n._bn0(n._conv_stem(x)))
+        fine = x
+        for i, block in enumerate(n._blocks):  # frozen, in eval: no drop-connect
+            x = block(x)
+            if i == self.fine_block:
+                fine = x
+        return pack_fine(n._swish(n._bn1(n._conv_head(x))), fine)
 
 
 # VGG-19 (configuration "E"), torchvision's layer indices so its state dicts load as they are.
@@ -184,13 +230,15 @@ def make_image_encoder(name: str, input_hw: tuple[int, int], weights: str | None
                        crop_top: float = 0.0) -> ImageEncoder:
     if not 0.0 <= crop_top < 1.0:
         raise ValueError(f"crop_top is {crop_top}, expected a share in [0, 1)")
-    if name in ("efficientnet-lite2", "efficientnet-lite0"):
-        enc: ImageEncoder = EfficientNetLiteEncoder(name.split("-")[1], input_hw)
+    base = name.removesuffix(FINE_SUFFIX)
+    if base in ("efficientnet-lite2", "efficientnet-lite0"):
+        enc: ImageEncoder = EfficientNetLiteEncoder(base.split("-")[1], input_hw,
+                                                    fine=name != base)
     elif name == "vgg19":
         enc = VGG19Encoder(weights, input_hw)
     else:
         raise ValueError(f"image encoder is {name!r}, expected efficientnet-lite2, "
-                         f"efficientnet-lite0 or vgg19")
+                         f"efficientnet-lite0 (either with {FINE_SUFFIX}) or vgg19")
     enc.crop_top = float(crop_top)
     return enc
 

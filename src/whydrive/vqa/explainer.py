@@ -70,7 +70,8 @@ class Explainer:
         self.protocol = ckpt.get("protocol") or ("scene" if REFUSAL in self.answers
                                                  else "maneuver")
         self.geometry = GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top,
-                                     tuple(ckpt["grid_hw"])) if self.grounding else None
+                                     cfg.pointer_hw(tuple(ckpt["grid_hw"]))) \
+            if self.grounding else None
         file = self.model_dir / CHECKPOINT_FILE if self.model_dir.is_dir() else self.model_dir
         self.checkpoint_hash = hashlib.sha256(file.read_bytes()).hexdigest()
         # A live stream asks about frame t with an earlier one as the previous frame:

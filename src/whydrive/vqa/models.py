@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from whydrive.vqa.encoders import LSTMQuestionEncoder
+from whydrive.vqa.encoders import FINE_SUFFIX, LITE_CHANNELS, LSTMQuestionEncoder, unpack_fine
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,19 @@ class ModelConfig:
     @property
     def reads_prev_frame(self) -> bool:
         return self.kind == "strong" and self.use_prev_frame
+
+    @property
+    def fine_cells(self) -> bool:
+        """strong only: the encoder packs a stride-16 grid beside its stride-32 one
+        (`efficientnet-lite0+s16`); attention, pointer and box head then work on the finer
+        cells."""
+        return self.kind == "strong" and self.image_encoder.endswith(FINE_SUFFIX)
+
+    def pointer_hw(self, grid_hw: tuple[int, int]) -> tuple[int, int]:
+        """The cells the attention and the pointer run over, for an encoder grid of
+        `grid_hw`."""
+        h, w = grid_hw
+        return (2 * h, 2 * w) if self.fine_cells else (h, w)
     embed_dim: int = 300
     hidden: int = 1024
     head_hidden: int = 1000
@@ -102,11 +115,17 @@ class GridReducer(nn.Module):
 
 
 class QuestionAttention(nn.Module):
-    """Question-guided soft attention over grid cells (with position embeddings)."""
+    """Question-guided soft attention over grid cells (with position embeddings). With
+    `fine_channels` the grid is packed (`encoders.pack_fine`) and the cells are the
+    stride-16 ones: each gets its own features plus its stride-32 cell's."""
 
     def __init__(self, channels: int, q_dim: int, cells: int, dim: int = 256,
-                 glimpses: int = 2) -> None:
+                 glimpses: int = 2, fine_channels: int = 0) -> None:
         super().__init__()
+        self.fine_channels = fine_channels
+        if fine_channels:
+            self.v_fine = nn.Conv2d(fine_channels, dim, 1)
+            channels = LITE_CHANNELS
         self.v = nn.Conv2d(channels, dim, 1)
         self.pos = nn.Parameter(torch.zeros(1, dim, cells))
         self.q = nn.Linear(q_dim, dim)
@@ -118,7 +137,12 @@ class QuestionAttention(nn.Module):
 
     def cells(self, grid: torch.Tensor) -> torch.Tensor:
         """The cells' features (B, D, P), which do not depend on the question."""
-        return torch.flatten(self.v(grid), 2) + self.pos
+        if not self.fine_channels:
+            return torch.flatten(self.v(grid), 2) + self.pos
+        coarse, fine = unpack_fine(grid)
+        v = self.v(coarse)
+        v = v.repeat_interleave(2, dim=2).repeat_interleave(2, dim=3) + self.v_fine(fine)
+        return torch.flatten(v, 2) + self.pos
 
     def attend(self, v: torch.Tensor, q: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -138,7 +162,9 @@ class StrongVQA(nn.Module):
         cells = grid_hw[0] * grid_hw[1]
         self.q_proj = nn.Sequential(nn.Linear(q_dim, dim), nn.ReLU())
         self.layout = GridReducer(image_channels, 32, cells, dim)
-        self.attention = QuestionAttention(image_channels, dim, cells)
+        fine = (image_channels - LITE_CHANNELS) // 4 if cfg.fine_cells else 0
+        self.attention = QuestionAttention(image_channels, dim, 4 * cells if fine else cells,
+                                           fine_channels=fine)
         v_dim = dim + self.attention.out_dim
         if cfg.use_prev_frame:
             self.motion = GridReducer(image_channels, 16, cells, dim // 2)

@@ -284,13 +284,13 @@ class _ImageGraph(nn.Module):
     """uint8 NHWC frames -> (pooled, grid), normalised with the torch encoder's float ops (so
     the same numbers go into the CNN)."""
 
-    def __init__(self, net: nn.Module) -> None:
+    def __init__(self, encoder: EfficientNetLiteEncoder) -> None:
         super().__init__()
-        self.net = net
+        self.encoder = encoder
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = (x.permute(0, 3, 1, 2).float() - LITE_MEAN) / LITE_STD
-        g = self.net.extract_features(x)
+        g = self.encoder.grid(x)
         return g.mean(dim=(2, 3)), g
 
 
@@ -311,7 +311,7 @@ class OnnxImageEncoder:
         probe = {"frames": np.random.default_rng(0).integers(0, 256, (1, h, w, 3),
                                                              dtype=np.uint8)}
         was_training = encoder.net.training
-        graph = _ImageGraph(encoder.net)
+        graph = _ImageGraph(encoder)
         key = weights_key(f"{self.cache_name}|{LITE_MEAN}|{LITE_STD}", graph,
                           "efficientnet-lite-pytorch")
         self.graph = CachedGraph(self.cache_name, key, graph, probe, ["pooled", "grid"],

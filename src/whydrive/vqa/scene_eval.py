@@ -63,7 +63,8 @@ def geometry_of(ckpt: dict) -> GridGeometry | None:
     cfg = from_dict(ModelConfig, ckpt["model_config"])
     if not cfg.grounding or "frame_hw" not in ckpt:
         return None
-    return GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top, tuple(ckpt["grid_hw"]))
+    return GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top,
+                        cfg.pointer_hw(tuple(ckpt["grid_hw"])))
 
 
 def predict_scene(model, ckpt: dict, data: Path, items: list[Item], progress: bool = True

@@ -42,7 +42,12 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     patience: int = 8
-    """Epochs without a better validation loss before stopping."""
+    """Epochs without a better validation score before stopping."""
+    select: str = "loss"
+    """The validation score that picks the epoch kept: "loss" (cross-entropy) or "accuracy".
+    A scene model's validation loss turns up after its second epoch while its accuracy still
+    climbs (temperature scaling, fitted after, restores the calibration loss selection
+    guards)."""
     val_fraction: float = 0.2
     """Share of each category's segments held out for validation (whole segments)."""
     converged_loss: float = 2e-3
@@ -376,12 +381,25 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
     that epoch."""
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     rng = random.Random(seed)
-    best = {"val_loss": float("inf"), "epoch": -1, "state": None}
+    if tcfg.select not in ("loss", "accuracy"):
+        raise ValueError(f"select is {tcfg.select!r}, expected loss or accuracy")
+
+    def score(lg: torch.Tensor, tg: torch.Tensor) -> tuple[float, float]:
+        """(validation loss, validation accuracy over the questions with an answer)."""
+        asked = tg != -100
+        return (F.cross_entropy(lg, tg, ignore_index=-100).item(),
+                (lg[asked].argmax(1) == tg[asked]).float().mean().item())
+
+    def worse(row: dict) -> float:  # lower is better
+        # Without validation questions the training loss stands in, whatever `select` says.
+        return row["val_loss"] if tcfg.select == "loss" or not val_ex else -row["val_accuracy"]
+
+    best = {"score": float("inf"), "epoch": -1, "state": None}
     if tcfg.init and val_ex:
         # Fine-tuning: the start is a candidate too, so that training never leaves a model
         # worse on validation than the one it began from.
-        lg, tg = _logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame)
-        best = {"val_loss": F.cross_entropy(lg, tg, ignore_index=-100).item(), "epoch": -1,
+        loss, acc = score(*_logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame))
+        best = {"score": worse({"val_loss": loss, "val_accuracy": acc}), "epoch": -1,
                 "state": {k: v.clone() for k, v in model.state_dict().items()}}
     history = []
     groups: dict[str, list[int]] = {}
@@ -420,16 +438,15 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
             n += len(b["target"])
         row = {"epoch": epoch, "train_loss": total / max(n, 1)}
         if val_ex:
-            lg, tg = _logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame)
-            row["val_loss"] = F.cross_entropy(lg, tg, ignore_index=-100).item()
-            row["val_accuracy"] = (lg.argmax(1) == tg).float().mean().item()
+            row["val_loss"], row["val_accuracy"] = score(
+                *_logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame))
         else:
             row["val_loss"] = row["train_loss"]
         history.append(row)
         bar.set_postfix(loss=f"{row['train_loss']:.3f}", val=f"{row['val_loss']:.3f}",
                         acc=f"{row.get('val_accuracy', float('nan')):.3f}")
-        if row["val_loss"] < best["val_loss"] - 1e-5:
-            best = {"val_loss": row["val_loss"], "epoch": epoch,
+        if worse(row) < best["score"] - 1e-5:
+            best = {"score": worse(row), "epoch": epoch,
                     "state": {k: v.clone() for k, v in model.state_dict().items()}}
             if val_ex and row["val_loss"] < tcfg.converged_loss:
                 break
@@ -489,7 +506,8 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     grid_hw = cache.grid_hw
     sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
     frame_hw = tuple(load_rgb(data / items[0].image).shape[:2])
-    geometry = GridGeometry(frame_hw, mcfg.crop_top, grid_hw) if mcfg.grounding else None
+    geometry = (GridGeometry(frame_hw, mcfg.crop_top, mcfg.pointer_hw(grid_hw))
+                if mcfg.grounding else None)
     if mcfg.grounding and not any(i.box for i in items):
         raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
                          f"model needs a scene dataset (`dataset build --protocol scene`)")

@@ -36,7 +36,8 @@ def _short(answer: str) -> str:
 
 def overlay(frame: np.ndarray, attention: np.ndarray, grid_hw: tuple[int, int],
             crop_top: float) -> np.ndarray:
-    """The frame with the attention (P,) drawn as a red heat map over the encoder's view."""
+    """The frame with the attention (P,) drawn as a red heat map over the encoder's view
+    (`grid_hw`: the attention's cells, `ModelConfig.pointer_hw`)."""
     h, w = frame.shape[:2]
     top = int(round(h * crop_top))
     heat = attention.reshape(grid_hw)
@@ -89,7 +90,8 @@ def main() -> None:
         tiles = []
         for it, ans, p, att in pick:
             img = load_rgb(args.data / it.image)
-            tile = Image.fromarray(overlay(img, att, tuple(ex.ckpt["grid_hw"]), cfg.crop_top))
+            tile = Image.fromarray(overlay(img, att, cfg.pointer_hw(tuple(ex.ckpt["grid_hw"])),
+                                            cfg.crop_top))
             tile = tile.resize((320, 240), Image.Resampling.BILINEAR)
             d = ImageDraw.Draw(tile)
             d.rectangle([0, 0, 320, 34], fill=(0, 0, 0))

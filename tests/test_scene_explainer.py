@@ -308,6 +308,8 @@ def test_fine_cells_keep_the_stride_16_grid_and_point_on_it(scene, tmp_path):
                                    select="accuracy"), progress=False)
     model, ckpt = load_checkpoint(out)
     assert ckpt["grid_hw"] == [4, 7] and model.cfg.pointer_hw((4, 7)) == (8, 14)
+    acc = [h["val_accuracy"] for h in ckpt["history"]]
+    assert ckpt["best_epoch"] == acc.index(max(acc))  # --select accuracy
     ex = Explainer(out)
     assert ex.geometry.grid_hw == (8, 14)
     prev = load_rgb(ds / it.prev_image)

@@ -192,16 +192,19 @@ def synthetic_checkpoint(out: str | Path | None = None, kind: str = "strong",
     cfg = config_for(kind, **model_kw)
     h, w = cfg.input_hw
     grid_hw = (-(-h // 32), -(-w // 32))  # EfficientNet-Lite's stride-32 grid
+    from whydrive.vqa.encoders import make_image_encoder
+
+    channels = make_image_encoder(cfg.image_encoder, cfg.input_hw).channels
     vocab = Vocabulary(["why", "is", "the", "car", "doing", "this"])
     torch.manual_seed(seed)
-    ms = [build_model(cfg, 1280, grid_hw, vocab, n_answers) for _ in range(members)]
+    ms = [build_model(cfg, channels, grid_hw, vocab, n_answers) for _ in range(members)]
     model = ms[0] if members == 1 else Ensemble(ms)
     out = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="whydrive-synth-"))
     out.mkdir(parents=True, exist_ok=True)
     ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model_config": to_dict(cfg), "train_config": {}, "seed": seed,
             "vocab": vocab.tokens, "answers": [f"answer {i}" for i in range(n_answers)],
-            "image_channels": 1280, "grid_hw": list(grid_hw), "temperature": 1.0,
+            "image_channels": channels, "grid_hw": list(grid_hw), "temperature": 1.0,
             "state_dict": model.state_dict(), "history": [], "best_epoch": -1,
             "members": members, "dataset": "synthetic", "prev_offset_s": 0.3}
     torch.save(ckpt, out / CHECKPOINT_FILE)

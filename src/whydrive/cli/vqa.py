@@ -115,6 +115,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         kw["input_hw"] = (int(parts[0]), int(parts[1]))
     if image_encoder:
         _choice("--image-encoder", image_encoder, IMAGE_ENCODERS)
+        if model != "strong" and image_encoder.endswith("+s16"):
+            _fail(f"--image-encoder {image_encoder} is for --model strong (its attention "
+                  f"runs over the stride-16 cells); the {model} model pools the grid")
         kw["image_encoder"] = image_encoder
     if vgg_weights:
         if not vgg_weights.is_file():
@@ -141,10 +144,14 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         except ValueError as e:
             _fail(str(e))
     epoch = ckpt["best_epoch"]
+
+    def kept(history: list[dict], e: int) -> float | None:  # -1: the --init start was kept
+        return history[e].get("val_accuracy") if e >= 0 else None
+
     if ckpt["members"] == 1:
-        val = ckpt["history"][epoch].get("val_accuracy")
+        val = kept(ckpt["history"], epoch)
     else:
-        val = [h[e].get("val_accuracy") for h, e in zip(ckpt["history"], epoch, strict=True)]
+        val = [kept(h, e) for h, e in zip(ckpt["history"], epoch, strict=True)]
     typer.echo(json.dumps({"out": str(out), "best_epoch": epoch, "val_accuracy": val,
                            "temperature": ckpt["temperature"]}))
 

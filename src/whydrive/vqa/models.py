@@ -9,6 +9,8 @@ question encoder, fusion, answer head.
   half of the grid; question-guided attention over the grid adds what the question asks
   about; the difference to the previous frame adds the motion (the car's yaw rate); the
   question comes from the MiniLM sentence encoder, so unseen phrasings land near known ones.
+  With an encoder named `...+s16` the attention (and the grounding pointer with it) runs
+  over the stride-16 cells: each fine cell's own features plus its stride-32 cell's.
 
 `use_image` / `use_question` switch an input off (a learned constant takes its place), which
 gives the question-only and image-only baselines trained exactly the same way.
@@ -163,6 +165,10 @@ class StrongVQA(nn.Module):
         self.q_proj = nn.Sequential(nn.Linear(q_dim, dim), nn.ReLU())
         self.layout = GridReducer(image_channels, 32, cells, dim)
         fine = (image_channels - LITE_CHANNELS) // 4 if cfg.fine_cells else 0
+        if cfg.fine_cells and (fine <= 0 or (image_channels - LITE_CHANNELS) % 4):
+            raise ValueError(f"image encoder {cfg.image_encoder} packs a stride-16 grid, but "
+                             f"the grid has {image_channels} channels; expected "
+                             f"{LITE_CHANNELS} plus 4 per fine channel")
         self.attention = QuestionAttention(image_channels, dim, 4 * cells if fine else cells,
                                            fine_channels=fine)
         v_dim = dim + self.attention.out_dim

@@ -46,6 +46,7 @@ from whydrive.vqa.encoders import (
     SentenceEmbeddings,
     make_image_encoder,
     minilm,
+    pack_fine,
 )
 
 log = logging.getLogger(__name__)
@@ -312,8 +313,9 @@ class OnnxImageEncoder:
                                                              dtype=np.uint8)}
         was_training = encoder.net.training
         graph = _ImageGraph(encoder)
-        key = weights_key(f"{self.cache_name}|{LITE_MEAN}|{LITE_STD}", graph,
-                          "efficientnet-lite-pytorch")
+        # pack_fine is a function, not a layer: its source goes into the key by hand.
+        key = weights_key(f"{self.cache_name}|{LITE_MEAN}|{LITE_STD}|"
+                          f"{inspect.getsource(pack_fine)}", graph, "efficientnet-lite-pytorch")
         self.graph = CachedGraph(self.cache_name, key, graph, probe, ["pooled", "grid"],
                                  cache, threads)
         encoder.net.train(was_training)  # exporting put it in eval mode: the caller's again

@@ -468,6 +468,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     learn on one thread."""
     if tcfg.members < 1:
         raise ValueError(f"members is {tcfg.members}, expected at least 1")
+    if tcfg.select not in ("loss", "accuracy"):
+        raise ValueError(f"select is {tcfg.select!r}, expected loss or accuracy")
     if not isinstance(tcfg.augment, int) or tcfg.augment < 0:
         raise ValueError(f"augment is {tcfg.augment!r}, expected a whole number of 0 or more")
     return _train_vqa(Path(data), Path(out), mcfg, tcfg, progress, save)

@@ -220,12 +220,17 @@ class FeatureCache:
     def _add(self, keys: list[str], pooled: list[torch.Tensor], grids: list[torch.Tensor]
              ) -> None:
         new_p, new_g = torch.cat(pooled), torch.cat(grids)
-        self._append(keys, new_p, new_g)
         self.dir.mkdir(parents=True, exist_ok=True)
         name = f"features-{len(self.chunks):04d}.pt"
         tmp = self.dir / (name + ".tmp")
         torch.save({"pooled": new_p, "grid": new_g, "keys": keys}, tmp)
         os.replace(tmp, self.dir / name)
+        del new_p, new_g
+        # Read back mapped, as a later run would: kept in hand, a scene dataset's freshly
+        # computed grids stayed in anonymous memory (14 GB; two trainings side by side ran
+        # out of memory), where mapped pages are the OS's to drop and share.
+        d = torch.load(self.dir / name, weights_only=True, mmap=True)
+        self._append(d["keys"], d["pooled"], d["grid"])
         self.chunks.append(name)
         tmp = self.dir / "index.json.tmp"
         tmp.write_text(json.dumps(self.chunks))

@@ -129,14 +129,19 @@ answer heads (issue 7 used five: 0.968 -> 0.9705 for one -> five; three keep the
 checkpoint under 25 MB in float16)."""
 
 
-SCENE_MODEL = {"image_encoder": "efficientnet-lite0", "input_hw": (256, 448), "crop_top": 0.2,
-               "mirror_augment": False, "grounding": True}
+SCENE_MODEL = {"image_encoder": "efficientnet-lite0+s16", "input_hw": (256, 448),
+               "crop_top": 0.2, "mirror_augment": False, "grounding": True}
 """The strong model's defaults on a scene dataset: traffic lights' heads stand above the
 horizon, which the maneuver recipe's 40% cut removes, so only the top 20% (sky) goes, and
 a taller input keeps the same scale; the grounding head points at the answer's object.
 Lite0 because each answer encodes a frame and its previous frame within a 40 ms bar: at
-256x448 on two cores it takes 15 ms a frame, Lite2 21 ms. Mirroring is off: the scene
-answers hold few left/right words, and mirrored features would double the 10 GB cache."""
+256x448 on two cores it takes 15 ms a frame, Lite2 21 ms. Its last stride-16 block rides
+along (`+s16`): attention, pointer and box head run over 16x28 cells, since pedestrians
+and lamps are often smaller than a stride-32 cell (issue 17, one dataset and seed: best
+validation accuracy 0.719 -> 0.752 in three epochs; test 0.764 against the stride-32
+model's 0.720, which was selected on loss). Mirroring is off: the
+scene answers hold few left/right words, and mirrored features would double the 12 GB
+cache."""
 
 
 def paper_config(**kw) -> ModelConfig:
@@ -160,10 +165,13 @@ def config_for(kind: str, data: str | Path | None = None, **kw) -> ModelConfig:
 
 
 SCENE_TRAINING = {"group_by_frame": True, "batch_size": 64, "lr": 5e-4, "members": 1,
-                  "epochs": 12}
+                  "epochs": 12, "select": "accuracy"}
 """The strong model's training defaults on a scene dataset: batches of whole frames (each
 frame's features computed once for its ~5 questions) and one answer head: an epoch of
-82k questions takes minutes on two cores, not seconds."""
+82k questions takes minutes on two cores, not seconds. The epoch is picked on validation
+accuracy: the loss turns up after the first or second epoch while accuracy still climbs
+(stride-32 model: 0.697, 0.706, 0.719, 0.710 at validation losses 0.695, 0.695, 0.677,
+0.858)."""
 
 
 def train_config_for(kind: str, data: str | Path | None = None, **kw) -> TrainConfig:

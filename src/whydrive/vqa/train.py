@@ -138,7 +138,7 @@ Lite0 because each answer encodes a frame and its previous frame within a 40 ms 
 256x448 on two cores it takes 15 ms a frame, Lite2 21 ms. Its last stride-16 block rides
 along (`+s16`): attention, pointer and box head run over 16x28 cells, since pedestrians
 and lamps are often smaller than a stride-32 cell (issue 17, one dataset and seed: best
-validation accuracy 0.719 -> 0.752 in three epochs; test 0.764 against the stride-32
+validation accuracy 0.721 in six epochs -> 0.752 in three; test 0.764 against the stride-32
 model's 0.720, which was selected on loss). Mirroring is off: the
 scene answers hold few left/right words, and mirrored features would double the 12 GB
 cache."""
@@ -170,8 +170,8 @@ SCENE_TRAINING = {"group_by_frame": True, "batch_size": 64, "lr": 5e-4, "members
 frame's features computed once for its ~5 questions) and one answer head: an epoch of
 82k questions takes minutes on two cores, not seconds. The epoch is picked on validation
 accuracy: the loss turns up after the first or second epoch while accuracy still climbs
-(stride-32 model: 0.697, 0.706, 0.719, 0.710 at validation losses 0.695, 0.695, 0.677,
-0.858)."""
+(stride-32 model: 0.697, 0.706, 0.719, 0.710, 0.721, 0.719 at validation losses 0.695,
+0.695, 0.677, 0.858, 0.929, 0.950)."""
 
 
 def train_config_for(kind: str, data: str | Path | None = None, **kw) -> TrainConfig:

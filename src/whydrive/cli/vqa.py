@@ -98,7 +98,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     if patience is not None:
         _at_least("--patience", patience, 0)
     if select is not None:
-        _choice("--select", select, ("loss", "accuracy"))
+        from whydrive.vqa.train import SELECT_SCORES
+
+        _choice("--select", select, SELECT_SCORES)
     if image_swap is not None:
         _within("--image-swap", image_swap, 0.0, 1.0)
     if point_weight is not None and not 0 <= point_weight <= 100:

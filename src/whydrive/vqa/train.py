@@ -34,6 +34,9 @@ CHECKPOINT_VERSION = 2
 CHECKPOINT_FILE = "model.pt"
 
 
+SELECT_SCORES = ("loss", "accuracy")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     split: str = "train"
@@ -43,7 +46,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     patience: int = 8
     """Epochs without a better validation score before stopping."""
-    select: str = "loss"
+    select: str = "loss"  # one of SELECT_SCORES
     """The validation score that picks the epoch kept: "loss" (cross-entropy) or "accuracy".
     A scene model's validation loss turns up after its second epoch while its accuracy still
     climbs (temperature scaling, fitted after, restores the calibration loss selection
@@ -389,9 +392,6 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
     that epoch."""
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     rng = random.Random(seed)
-    if tcfg.select not in ("loss", "accuracy"):
-        raise ValueError(f"select is {tcfg.select!r}, expected loss or accuracy")
-
     def score(lg: torch.Tensor, tg: torch.Tensor) -> tuple[float, float]:
         """(validation loss, validation accuracy over the questions with an answer)."""
         asked = tg != -100
@@ -476,8 +476,8 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
     learn on one thread."""
     if tcfg.members < 1:
         raise ValueError(f"members is {tcfg.members}, expected at least 1")
-    if tcfg.select not in ("loss", "accuracy"):
-        raise ValueError(f"select is {tcfg.select!r}, expected loss or accuracy")
+    if tcfg.select not in SELECT_SCORES:
+        raise ValueError(f"select is {tcfg.select!r}, expected one of {SELECT_SCORES}")
     if not isinstance(tcfg.augment, int) or tcfg.augment < 0:
         raise ValueError(f"augment is {tcfg.augment!r}, expected a whole number of 0 or more")
     return _train_vqa(Path(data), Path(out), mcfg, tcfg, progress, save)

@@ -395,6 +395,18 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
                           f"{G}/m2"], "--image-swap"),
     ("train-out-not-checkpoint", ["vqa", "train", "--data", DS, "--out", f"{B}/junk"],
      ("junk", "no VQA checkpoint")),
+    ("train-init-missing", ["vqa", "train", "--data", DS, "--init", f"{B}/absent", "--out",
+                            f"{G}/m2"], ("absent", "no VQA checkpoint")),
+    ("train-init-and-encoder", ["vqa", "train", "--data", DS, "--init", MODEL,
+                                "--crop-top", "0.2", "--out", f"{G}/m2"],
+     ("--init", "--crop-top")),
+    ("train-init-is-out", ["vqa", "train", "--data", DS, "--init", f"{G}/m2", "--out",
+                           f"{G}/m2"], ("--init", "the --out directory")),
+    # vqa refusal
+    ("refusal-model-missing", ["vqa", "refusal", "--model", f"{B}/absent"],
+     ("absent", "no VQA checkpoint")),
+    ("refusal-not-scene", ["vqa", "refusal", "--model", MODEL, "--data", DS],
+     ("ds", "no scene family")),
     # vqa evaluate
     ("eval-model-missing", ["vqa", "evaluate", "--model", f"{B}/absent", "--data", DS,
                             "--split", "train"], ("absent", "no VQA checkpoint")),

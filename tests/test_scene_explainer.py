@@ -79,6 +79,32 @@ def test_refusal_calibration_on_the_sentence_encoder():
                        [REFUSAL]) is None
 
 
+def test_refusal_leaves_each_kind_of_question_out_so_new_phrasings_stay_answerable():
+    from whydrive.dataset.scene import template_key
+    from whydrive.vqa.encoders import SentenceEmbeddings
+
+    emb = SentenceEmbeddings()
+    qs = ["What is the car doing?", "What is the vehicle doing right now?",
+          "Describe the car's action.", "Is there a car ahead?", "Is a car in front of us?",
+          "How many cars can you see?", "How many cars are visible?",
+          "What colour is the traffic light ahead?", "Is the light ahead red, yellow or green?",
+          "What is the driver's name?", "Will it rain tomorrow?", "asdfgh qwerty?"]
+    kinds = [template_key(q) or q for q in qs]
+    assert kinds[:3] == ["action"] * 3 and kinds[9:] == ["unanswerable"] * 3
+    answerable = [True] * 9 + [False] * 3
+    by_phrasing = fit_refusal(qs, qs, answerable, lambda x: emb(x).numpy(), ["Yes.", REFUSAL])
+    by_kind = fit_refusal(qs, kinds, answerable, lambda x: emb(x).numpy(), ["Yes.", REFUSAL])
+    # A phrasing's siblings say the same in nearly the same words: leaving only the phrasing
+    # out overestimates how close a passenger's own words come.
+    assert (by_kind.calibration["answerable_similarity_min"]
+            < by_phrasing.calibration["answerable_similarity_min"] - 0.2)
+    assert by_kind.s0 < by_phrasing.s0
+    fresh, far = emb(["Tell me what the ego vehicle is doing.",
+                      "What is the capital of France?"])[:, None]
+    assert by_kind.p_far(fresh)[0] < by_phrasing.p_far(fresh)[0] < 0.5
+    assert by_kind.p_far(far)[0] > 0.9
+
+
 def test_scene_evaluation_reports_families_grounding_and_refusals(scene, scene_model):
     from whydrive.vqa.scene_eval import evaluate_scene
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -83,7 +84,11 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                           "strong 3, paper 1)"),
               augment: int = typer.Option(0, "--augment", help="augmented versions of each "
                                           "training frame (colour jitter, crop, blur, JPEG), "
-                                          "one drawn per frame and epoch")) -> None:
+                                          "one drawn per frame and epoch"),
+              init: Path = typer.Option(None, "--init", help="checkpoint to go on training "
+                                        "from (its model config and weights; the start is "
+                                        "scored first and kept if no epoch beats it)")
+              ) -> None:
     """Train a VQA model on a dataset split (validation: whole segments; early stopping).
     The strong model's defaults are the faithful recipe (README)."""
     _choice("--model", model, MODEL_KINDS)
@@ -131,18 +136,32 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     _out_dir("--out", out, "VQA checkpoint (model.pt)", _is_checkpoint_dir)
     if out.resolve() == data.resolve():
         _fail(f"--out {out} is the --data directory; expected a directory of its own")
+    mcfg = None
+    if init is not None:
+        if kw:
+            _fail(f"--init {init} brings its own model config; drop "
+                  f"{', '.join('--' + k.replace('_', '-') for k in kw)}")
+        if init.resolve() == out.resolve():
+            _fail(f"--init {init} is the --out directory; expected another directory, so "
+                  f"that the start stays as it was")
+        from whydrive.config import from_dict
+        from whydrive.vqa.models import ModelConfig
+
+        mcfg = from_dict(ModelConfig, _vqa_checkpoint(init)["model_config"],
+                         where=f"{init}: model_config")
+        model = mcfg.kind
     _torch_setup()
     from whydrive.vqa.train import config_for, train_config_for, train_vqa
 
     with _removed_on_failure(out):
         try:
-            ckpt = train_vqa(data, out, config_for(model, data, **kw),
-                             train_config_for(model, data, split=split, seed=seed,
-                                              epochs=epochs, members=members, lr=lr,
-                                              patience=patience, select=select,
-                                              image_swap=image_swap,
-                                              point_weight=point_weight,
-                                              augment=augment))
+            tcfg = train_config_for(model, data, split=split, seed=seed, epochs=epochs,
+                                    members=members, lr=lr, patience=patience,
+                                    select=select, image_swap=image_swap,
+                                    point_weight=point_weight, augment=augment)
+            if init is not None:
+                tcfg = replace(tcfg, init=str(init))
+            ckpt = train_vqa(data, out, mcfg or config_for(model, data, **kw), tcfg)
         except ValueError as e:
             _fail(str(e))
     epoch = ckpt["best_epoch"]
@@ -200,6 +219,22 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
     typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
 
 
+@vqa_app.command("refusal")
+def vqa_refusal(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
+                data: Path = typer.Option(None, "--data", show_default="the dataset it was "
+                                          "trained on", help="its scene dataset")) -> None:
+    """Re-fit a scene model's far-question refusal from its training questions (after a
+    change to the calibration), keeping its weights; prints the old and new calibration."""
+    _vqa_checkpoint(model)
+    _torch_setup()
+    from whydrive.vqa.train import refit_refusal
+
+    try:
+        typer.echo(json.dumps(refit_refusal(model, data)))
+    except ValueError as e:
+        _fail(str(e))
+
+
 @vqa_app.command("crossval")
 def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset directory"),
                  model: str = typer.Option("strong", "--model", help="paper or strong"),
@@ -234,8 +269,6 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
         model = mcfg.kind
     _out_dir("--out", out)
     _torch_setup()
-    from dataclasses import replace
-
     from whydrive.vqa.crossval import cross_validate
     from whydrive.vqa.train import config_for, train_config_for
 

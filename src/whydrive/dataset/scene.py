@@ -283,7 +283,7 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
                                                  g["cause"]))
     out["unanswerable"].append(SceneQA(_pick("unanswerable", key, paraphrase), REFUSAL,
                                        "unanswerable"))
-    return {f: [dataclasses.replace(qa, sub=qa.sub or _template_key(qa.question))
+    return {f: [dataclasses.replace(qa, sub=qa.sub or template_key(qa.question))
                 for qa in qas] for f, qas in out.items()}
 
 
@@ -311,7 +311,10 @@ def _patterns() -> list:
 _TEMPLATE_PATTERNS = _patterns()
 
 
-def _template_key(question: str) -> str:
+def template_key(question: str) -> str:
+    """The kind of question (its key in `T`: "action", "exist_ped", ...) that a question's
+    template belongs to, training phrasing or paraphrase alike; "" for a question of no
+    template."""
     for k, (train, para) in T.items():
         for t in (*train, *para):
             head = t.split("{")[0]

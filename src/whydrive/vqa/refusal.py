@@ -6,10 +6,15 @@ confidence. So the question's sentence embedding (MiniLM, normalised) is compare
 those of the answerable training questions: its largest cosine similarity `s` says how
 far it is from every template.
 
-Calibration: a fresh paraphrase of an answerable template must stay answerable, so the
-similarities a new phrasing reaches are estimated leaving each template out: every
-answerable training question's largest similarity to the questions of *other* templates.
-The unanswerable training questions give the other side. A logistic curve
+Calibration: a fresh phrasing of an answerable question must stay answerable, so the
+similarities a new phrasing reaches are estimated leaving each *kind* of question out: every
+answerable training question's largest similarity to the questions of other kinds (for the
+scene protocol, other keys of `dataset.scene.T`: all phrasings of "what is the car doing?"
+are left out together). Leaving out only the phrasing itself kept its sibling phrasings,
+which say the same thing in nearly the same words, so it set the threshold where the
+passenger's own words already fall: on the held-out paraphrase split 0.040 of answerable
+questions were refused, and "Tell me what the ego vehicle is doing." 83% of the time (the
+model replaced, stop 29). The unanswerable training questions give the other side. A logistic curve
 `p_far(s) = sigmoid(a * (s0 - s))` is fitted to both (classes weighted equally, an L2 pull
 on `a`), and at answer time the refusal's probability becomes
 `p_refuse + (1 - p_refuse) * p_far`, the other answers scaled by `1 - p_far`.
@@ -84,30 +89,31 @@ def _logistic(s: np.ndarray, y: np.ndarray, l2: float = 1e-5, steps: int = 200
     return float(a), float(theta[1] / a) if a else 0.0
 
 
-def fit_refusal(questions: list[str], templates: list[str], answerable: list[bool],
+def fit_refusal(questions: list[str], kinds: list[str], answerable: list[bool],
                 embed, answers: list[str]) -> RefusalModel | None:
-    """From the training questions (each with its template, and whether it is answerable);
-    `embed`: questions -> normalised embeddings. None when the data has no refusal answer or
-    no unanswerable question to calibrate against."""
+    """From the training questions (each with its kind, the unit left out in calibration,
+    and whether it is answerable); `embed`: questions -> normalised embeddings. None when the
+    data has no refusal answer or no unanswerable question to calibrate against."""
     if REFUSAL not in answers or all(answerable) or not any(answerable):
         return None
     seen: dict[str, tuple[str, bool]] = {}
-    for q, t, ok in zip(questions, templates, answerable, strict=True):
+    for q, t, ok in zip(questions, kinds, answerable, strict=True):
         seen.setdefault(q, (t, ok))
     qs = sorted(seen)
     emb = np.asarray(embed(qs), dtype=np.float32)
-    tmpl = np.array([seen[q][0] for q in qs])
+    kind = np.array([seen[q][0] for q in qs])
     ok = np.array([seen[q][1] for q in qs])
     sim = emb @ emb[ok].T
-    loo = np.array([sim[i][tmpl[ok] != tmpl[i]].max() if (tmpl[ok] != tmpl[i]).any()
+    loo = np.array([sim[i][kind[ok] != kind[i]].max() if (kind[ok] != kind[i]).any()
                     else 1.0 for i in range(len(qs))])
-    # Answerable: their nearest other template; unanswerable: the nearest answerable one.
+    # Answerable: their nearest question of another kind; unanswerable: the nearest
+    # answerable one.
     s = np.where(ok, loo, sim.max(axis=1))
     a, s0 = _logistic(s.astype(np.float64), (~ok).astype(np.float64))
     cal = {"answerable_questions": int(ok.sum()), "unanswerable_questions": int((~ok).sum()),
            "answerable_similarity_min": float(s[ok].min()),
            "answerable_similarity_p05": float(np.quantile(s[ok], 0.05)),
            "unanswerable_similarity_max": float(s[~ok].max()),
-           "threshold": s0, "slope": a}
+           "threshold": s0, "slope": a, "left_out": "kind"}
     return RefusalModel(tuple(np.array(qs)[ok].tolist()), emb[ok], a, s0,
                         answers.index(REFUSAL), cal)

@@ -604,15 +604,39 @@ def _refusal(items: list[Item], answers: list[str], sentences: SentenceEmbedding
              ) -> dict | None:
     """The far-question refusal (`vqa.refusal`), calibrated on the training questions of a
     dataset with an unanswerable family; None otherwise."""
-    from whydrive.dataset.scene import template_of
+    from whydrive.dataset.scene import template_key
     from whydrive.vqa.refusal import fit_refusal
 
     if sentences is None or not any(i.family for i in items):
         return None
-    model = fit_refusal([i.question for i in items], [template_of(i.question) for i in items],
+    model = fit_refusal([i.question for i in items],
+                        [template_key(i.question) or i.question for i in items],
                         [i.family != "unanswerable" for i in items],
                         lambda qs: sentences(qs).numpy(), answers)
     return None if model is None else model.to_dict()
+
+
+def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict:
+    """Re-fit a trained scene model's far-question refusal from its training questions
+    (`data`, default the dataset it was trained on), keeping everything else: after a change
+    to the calibration, without retraining. Rewrites the checkpoint in place; returns the
+    old and new calibration."""
+    _, ckpt = load_checkpoint(model_dir)
+    file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
+    data = Path(data or ckpt["dataset"])
+    tcfg = from_dict(TrainConfig, ckpt["train_config"])
+    items = read_split(data, tcfg.split)
+    new = _refusal(items, ckpt["answers"], SentenceEmbeddings())
+    if new is None:
+        raise ValueError(f"{data}: split {tcfg.split!r} has no scene family or no "
+                         f"unanswerable question; expected the scene dataset {file} was "
+                         f"trained on")
+    old = (ckpt.get("refusal") or {}).get("calibration")
+    ckpt["refusal"] = new
+    tmp = file.with_name(file.name + ".tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, file)
+    return {"old": old, "new": new["calibration"]}
 
 
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:

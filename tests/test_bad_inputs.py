@@ -575,13 +575,29 @@ def test_bad_input_is_one_line_and_changes_nothing(args, names, ws, ports, monke
 def test_the_table_covers_every_command():
     groups = {"town show", "town stats", "town export", "town view", "driver eval",
               "agent train", "drive", "dataset build", "dataset import-vqa-ad", "vqa train",
-              "vqa evaluate", "vqa crossval", "vqa faithfulness", "vqa ask", "serve",
+              "vqa evaluate", "vqa crossval", "vqa faithfulness", "vqa refusal", "vqa ask", "serve",
               "log show", "log verify", "log export", "bench sim", "bench render", "bench vqa",
               "demo"}
     seen = {" ".join(a[:1]) if a[0] in ("drive", "serve", "demo") else " ".join(a[:2])
             for _, a, _ in ROWS}
     assert groups <= seen, groups - seen
     assert len(ROWS) >= 40
+
+
+def test_train_init_goes_on_from_the_checkpoint(ws, tmp_path):
+    """`vqa train --init`: the start's model config and weights, the start scored first."""
+    from whydrive.vqa.train import load_checkpoint
+
+    start = ws / "good" / "model"
+    result = runner.invoke(app, ["vqa", "train", "--data", str(ws / "good" / "ds"), "--init",
+                                 str(start), "--epochs", "1", "--out", str(tmp_path / "m")])
+    assert result.exit_code == 0, result.output
+    _, ckpt = load_checkpoint(tmp_path / "m")
+    _, first = load_checkpoint(start)
+    assert ckpt["model_config"] == first["model_config"]
+    assert ckpt["train_config"]["init"] == str(start)
+    kept = json.loads(result.stdout.splitlines()[-1])["best_epoch"]  # a list for >1 heads
+    assert ckpt["members"] == first["members"] == 1 and kept in (-1, 0)
 
 
 # ---- a real terminal ----------------------------------------------------------------------

@@ -147,9 +147,11 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         from whydrive.config import from_dict
         from whydrive.vqa.models import ModelConfig
 
-        mcfg = from_dict(ModelConfig, _vqa_checkpoint(init)["model_config"],
-                         where=f"{init}: model_config")
+        start = _vqa_checkpoint(init)
+        mcfg = from_dict(ModelConfig, start["model_config"], where=f"{init}: model_config")
         model = mcfg.kind
+        if members is None:  # each head goes on from its own
+            members = int(start.get("members") or 1)
     _torch_setup()
     from whydrive.vqa.train import config_for, train_config_for, train_vqa
 

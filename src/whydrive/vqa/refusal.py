@@ -12,11 +12,11 @@ answerable training question's largest similarity to the questions of other kind
 scene protocol, other keys of `dataset.scene.T`: all phrasings of "what is the car doing?"
 are left out together). Leaving out only the phrasing itself kept its sibling phrasings,
 which say the same thing in nearly the same words, so it set the threshold where the
-passenger's own words already fall: on the held-out paraphrase split 0.040 of answerable
-questions were refused, and "Tell me what the ego vehicle is doing." 83% of the time (the
-model replaced, stop 29). The unanswerable training questions give the other side. A logistic curve
-`p_far(s) = sigmoid(a * (s0 - s))` is fitted to both (classes weighted equally, an L2 pull
-on `a`), and at answer time the refusal's probability becomes
+passenger's own words already fall: the committed scene explainer refused 0.040 of the
+held-out paraphrase split's answerable questions that way, and "Tell me what the ego
+vehicle is doing." 83% of the time (README). The unanswerable training questions give the
+other side. A logistic curve `p_far(s) = sigmoid(a * (s0 - s))` is fitted to both (classes
+weighted equally, an L2 pull on `a`), and at answer time the refusal's probability becomes
 `p_refuse + (1 - p_refuse) * p_far`, the other answers scaled by `1 - p_far`.
 """
 

@@ -177,6 +177,22 @@ def test_replay_renders_the_logged_frame_and_removes_only_the_actor(scene):
         Intervention("paint", 1)
 
 
+def test_a_refusal_is_no_change_of_explanation():
+    import pandas as pd
+
+    from whydrive.vqa.scene_faithfulness import answer_changed, summarize_scene
+
+    removed = pd.Series(["none", "red_light", None, "pedestrian"], dtype=object)
+    removed[2] = np.nan  # as pandas stores a refusal's None beside strings
+    causes = ["red_light", "red_light", "red_light", "lead_car"]
+    assert answer_changed(removed, causes) == [True, False, False, True]
+    df = pd.DataFrame({"cause": causes, "pred": causes, "agree": True, "conf": 0.9,
+                       "pred_removed": removed, "cause_in_view": True, "replay_diff": 1.0,
+                       "changed": answer_changed(removed, causes), "agent_changes": True})
+    cf = summarize_scene(df)["counterfactual"]
+    assert cf["causal_faithfulness"] == 0.5 and cf["refused_in_view"] == 0.25
+
+
 def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, tmp_path):
     from whydrive.cli import app
 

@@ -62,6 +62,14 @@ def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> 
     return pd.DataFrame(rows)
 
 
+def answer_changed(removed, causes) -> list[bool]:
+    """Per frame: does the cause named with the cause removed differ from the logged one?
+    Only an answer that names another cause (or "nothing") has changed its explanation; a
+    refusal names none (None, or NaN once pandas holds it, which once passed as a change)
+    and is counted apart (`refused_in_view`)."""
+    return [isinstance(a, str) and a != c for a, c in zip(removed, causes, strict=True)]
+
+
 def _ask(ex: Explainer, frames, prevs, questions) -> tuple[list[str | None], np.ndarray]:
     p = ex.probabilities(frames, questions, prevs)
     return [cause_of_answer(ex.answers[i]) for i in p.argmax(1)], p.max(1)
@@ -121,8 +129,7 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
                     bool((a[0] != a[1]).any() or (b[0] != b[1]).any()) for a, b in got]
         replay_diff += [a[2] if a is not None else float("nan") for a, _ in got]
     cf = cf.assign(pred_removed=after, cause_in_view=in_view, replay_diff=replay_diff)
-    cf["changed"] = [a is not None and a != c for a, c in
-                     zip(cf["pred_removed"], cf["cause"], strict=True)]
+    cf["changed"] = answer_changed(cf["pred_removed"], cf["cause"])
     cf["agent_changes"] = cf["agent_effect"] > CAUSE_MARGIN
     df = df.join(cf[["pred_removed", "cause_in_view", "replay_diff", "changed",
                      "agent_changes"]])
@@ -149,6 +156,8 @@ def summarize_scene(df: pd.DataFrame) -> dict:
             "frames": len(cf), "frames_cause_in_view": len(seen),
             "causal_faithfulness": float(seen["changed"].mean()) if len(seen) else None,
             "causal_faithfulness_all_frames": float(cf["changed"].mean()),
+            "refused_in_view": float((~seen["pred_removed"].map(
+                lambda a: isinstance(a, str))).mean()) if len(seen) else None,
             "agent_changes_action": float(cf["agent_changes"].mean()),
             "per_cause": {c: {"frames": int((cf["cause"] == c).sum()),
                               "in_view": int((seen["cause"] == c).sum()),
@@ -181,7 +190,9 @@ def write_scene_faithfulness(out: Path, res: dict, df: pd.DataFrame,
                   f"is in view (removing it changes the frame or its previous frame).", "",
                   f"Causal faithfulness (answer stops naming the cause, cause in view): "
                   f"**{cf['causal_faithfulness']:.3f}**; over all these frames "
-                  f"{cf['causal_faithfulness_all_frames']:.3f}. The agent's own policy "
+                  f"{cf['causal_faithfulness_all_frames']:.3f}; a refusal or an answer "
+                  f"naming no cause is no change (in view: "
+                  f"{cf.get('refused_in_view') or 0:.3f} of them). The agent's own policy "
                   f"changes its action under the same intervention on "
                   f"{cf['agent_changes_action']:.3f} of them. Replay check: mean absolute "
                   f"difference of the re-rendered frame to the logged JPEG "

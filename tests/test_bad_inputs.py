@@ -400,8 +400,10 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
     ("train-init-and-encoder", ["vqa", "train", "--data", DS, "--init", MODEL,
                                 "--crop-top", "0.2", "--out", f"{G}/m2"],
      ("--init", "--crop-top")),
-    ("train-init-is-out", ["vqa", "train", "--data", DS, "--init", f"{G}/m2", "--out",
-                           f"{G}/m2"], ("--init", "the --out directory")),
+    ("train-init-is-out", ["vqa", "train", "--data", DS, "--init", f"{MODEL}/model.pt",
+                           "--out", MODEL], ("--init", "model.pt", "would write")),
+    ("train-init-members", ["vqa", "train", "--data", DS, "--init", MODEL, "--members", "2",
+                            "--out", f"{G}/m2"], ("--members", "1 answer head")),
     # vqa refusal
     ("refusal-model-missing", ["vqa", "refusal", "--model", f"{B}/absent"],
      ("absent", "no VQA checkpoint")),

@@ -79,6 +79,16 @@ def test_refusal_calibration_on_the_sentence_encoder():
                        [REFUSAL]) is None
 
 
+def test_every_phrasing_is_keyed_to_its_own_kind_of_question():
+    from whydrive.dataset.scene import CAUSE_NAMED, WHY_VERB, T, template_key
+
+    for key, (train, para) in T.items():
+        for t in (*train, *para):
+            for v, c in zip(WHY_VERB.values(), CAUSE_NAMED.values(), strict=False):
+                assert template_key(t.format(v=v, c=c)) == key, (t, v, c)
+    assert template_key("What is the weather on Mars?") == ""
+
+
 def test_refusal_leaves_each_kind_of_question_out_so_new_phrasings_stay_answerable():
     from whydrive.dataset.scene import template_key
     from whydrive.vqa.encoders import SentenceEmbeddings
@@ -177,20 +187,60 @@ def test_replay_renders_the_logged_frame_and_removes_only_the_actor(scene):
         Intervention("paint", 1)
 
 
+def test_vqa_refusal_refits_only_the_refusal(scene, scene_model, tmp_path):
+    import shutil
+
+    import torch
+
+    from whydrive.cli import app
+    from whydrive.dataset.scene import template_key
+    from whydrive.vqa.encoders import SentenceEmbeddings
+    from whydrive.vqa.refusal import RefusalModel
+    from whydrive.vqa.train import load_checkpoint
+
+    _, ds, _ = scene
+    shutil.copytree(scene_model, tmp_path / "m")
+    _, before = load_checkpoint(tmp_path / "m")
+    # As an older model: its refusal calibrated leaving out each phrasing alone.
+    items = read_split(ds, "train")
+    emb = SentenceEmbeddings()
+    old = fit_refusal([i.question for i in items], [i.question for i in items],
+                      [i.family != "unanswerable" for i in items],
+                      lambda x: emb(x).numpy(), before["answers"])
+    torch.save({**before, "refusal": old.to_dict()}, tmp_path / "m" / "model.pt")
+    for target in (tmp_path / "m" / "model.pt", tmp_path / "m"):  # a file or a directory
+        r = CliRunner().invoke(app, ["vqa", "refusal", "--model", str(target), "--data",
+                                     str(ds)])
+        assert r.exit_code == 0, r.output
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        _, after = load_checkpoint(tmp_path / "m")
+        assert res["new"] == after["refusal"]["calibration"]
+        # As training fits it (MiniLM batches the questions otherwise: float noise).
+        assert res["new"]["threshold"] == pytest.approx(
+            before["refusal"]["calibration"]["threshold"], abs=1e-5)
+        assert all(torch.equal(after["state_dict"][k], v)
+                   for k, v in before["state_dict"].items())
+    assert res["new"]["threshold"] < old.s0  # leaving kinds out reaches lower
+    kinds = {template_key(i.question) for i in items}
+    assert "" not in kinds and len(kinds) > 5
+    assert RefusalModel.from_dict(after["refusal"]).s0 == pytest.approx(res["new"]["threshold"])
+
+
 def test_a_refusal_is_no_change_of_explanation():
     import pandas as pd
 
     from whydrive.vqa.scene_faithfulness import answer_changed, summarize_scene
 
-    removed = pd.Series(["none", "red_light", None, "pedestrian"], dtype=object)
-    removed[2] = np.nan  # as pandas stores a refusal's None beside strings
     causes = ["red_light", "red_light", "red_light", "lead_car"]
-    assert answer_changed(removed, causes) == [True, False, False, True]
+    # A refusal's None as pandas 3 keeps it beside strings (NaN), and as pandas 2 does.
+    for removed in (pd.Series(["none", "red_light", None, "pedestrian"]),
+                    pd.Series(["none", "red_light", None, "pedestrian"], dtype=object)):
+        assert answer_changed(removed, causes) == [True, False, False, True]
     df = pd.DataFrame({"cause": causes, "pred": causes, "agree": True, "conf": 0.9,
                        "pred_removed": removed, "cause_in_view": True, "replay_diff": 1.0,
                        "changed": answer_changed(removed, causes), "agent_changes": True})
     cf = summarize_scene(df)["counterfactual"]
-    assert cf["causal_faithfulness"] == 0.5 and cf["refused_in_view"] == 0.25
+    assert cf["causal_faithfulness"] == 0.5 and cf["no_cause_in_view"] == 0.25
 
 
 def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, tmp_path):

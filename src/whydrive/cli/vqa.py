@@ -48,7 +48,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               model: str = typer.Option("paper", "--model", help="paper or strong"),
               out: Path = typer.Option(..., "--out"),
               split: str = typer.Option("train", "--split"),
-              seed: int = typer.Option(0, "--seed"),
+              seed: int = typer.Option(None, "--seed", show_default="0; with --init the "
+                                       "start's (it draws the validation segments)"),
               epochs: int = typer.Option(None, "--epochs", help="most epochs (default: "
                                          "strong on a scene dataset 12, else 60)"),
               image_encoder: str = typer.Option(None, "--image-encoder",
@@ -92,7 +93,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     """Train a VQA model on a dataset split (validation: whole segments; early stopping).
     The strong model's defaults are the faithful recipe (README)."""
     _choice("--model", model, MODEL_KINDS)
-    _seed(seed)
+    if seed is not None:
+        _seed(seed)
     if epochs is not None:
         _at_least("--epochs", epochs, 1)
     if members is not None:
@@ -138,20 +140,30 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         _fail(f"--out {out} is the --data directory; expected a directory of its own")
     mcfg = None
     if init is not None:
-        if kw:
-            _fail(f"--init {init} brings its own model config; drop "
-                  f"{', '.join('--' + k.replace('_', '-') for k in kw)}")
-        if init.resolve() == out.resolve():
-            _fail(f"--init {init} is the --out directory; expected another directory, so "
-                  f"that the start stays as it was")
+        given = [f for f, v in (("--image-encoder", image_encoder),
+                                ("--vgg-weights", vgg_weights), ("--crop-top", crop_top),
+                                ("--input-hw", input_hw)) if v is not None]
+        if given:
+            _fail(f"--init {init} brings its own model config; drop {', '.join(given)}")
+        start_file = init / "model.pt" if init.is_dir() else init
+        if start_file.resolve() == (out / "model.pt").resolve():
+            _fail(f"--init {init} is the checkpoint --out {out} would write; expected another "
+                  f"directory, so that the start stays as it was")
         from whydrive.config import from_dict
         from whydrive.vqa.models import ModelConfig
 
         start = _vqa_checkpoint(init)
         mcfg = from_dict(ModelConfig, start["model_config"], where=f"{init}: model_config")
         model = mcfg.kind
+        heads = int(start.get("members") or 1)
         if members is None:  # each head goes on from its own
-            members = int(start.get("members") or 1)
+            members = heads
+        elif members != heads:
+            _fail(f"--members is {members}, but --init {init} has {heads} answer head(s); "
+                  f"expected the same number, each going on from its own")
+        if seed is None:  # the same validation segments as the start's training
+            seed = int((start.get("train_config") or {}).get("seed", 0))
+    seed = 0 if seed is None else seed
     _torch_setup()
     from whydrive.vqa.train import config_for, train_config_for, train_vqa
 

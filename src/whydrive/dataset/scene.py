@@ -311,13 +311,12 @@ def _patterns() -> list:
 _TEMPLATE_PATTERNS = _patterns()
 
 
+_KEY_OF_TEMPLATE = {t: k for k, (train, para) in T.items() for t in (*train, *para)}
+
+
 def template_key(question: str) -> str:
     """The kind of question (its key in `T`: "action", "exist_ped", ...) that a question's
     template belongs to, training phrasing or paraphrase alike; "" for a question of no
-    template."""
-    for k, (train, para) in T.items():
-        for t in (*train, *para):
-            head = t.split("{")[0]
-            if question == t or (head and question.startswith(head)):
-                return k
-    return ""
+    template. Found through `template_of`'s full match: a prefix would put the premise's
+    "Why is the car reacting to {c}?" under the cause's "Why is the car {v}?"."""
+    return _KEY_OF_TEMPLATE.get(template_of(question), "")

@@ -114,6 +114,6 @@ def fit_refusal(questions: list[str], kinds: list[str], answerable: list[bool],
            "answerable_similarity_min": float(s[ok].min()),
            "answerable_similarity_p05": float(np.quantile(s[ok], 0.05)),
            "unanswerable_similarity_max": float(s[~ok].max()),
-           "threshold": s0, "slope": a, "left_out": "kind"}
+           "threshold": s0, "slope": a}
     return RefusalModel(tuple(np.array(qs)[ok].tolist()), emb[ok], a, s0,
                         answers.index(REFUSAL), cal)

@@ -8,7 +8,9 @@ against the cause the drive logged, and what happens when that cause is taken aw
 - Counterfactual faithfulness: frames whose logged cause is an actor (lead car,
   pedestrian, parked car) or a red light are replayed and re-rendered without that actor,
   or with that light green (`vqa.counterfactual`), the previous frame too, and the cause
-  question asked again. The answer must stop naming that cause. Beside it: how often the
+  question asked again. The answer must name another cause (or nothing) instead: a refusal,
+  or any answer naming no cause, is no change of explanation and is counted apart
+  (`no_cause_in_view`). Beside it: how often the
   driver's own policy changes its action under the same intervention (the logged effect of
   removing the hazard above `CAUSE_MARGIN`; by the cause's definition it always does). A
   cause the camera does not show (a light whose head is above the frame at the stop line)
@@ -65,8 +67,8 @@ def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> 
 def answer_changed(removed, causes) -> list[bool]:
     """Per frame: does the cause named with the cause removed differ from the logged one?
     Only an answer that names another cause (or "nothing") has changed its explanation; a
-    refusal names none (None, or NaN once pandas holds it, which once passed as a change)
-    and is counted apart (`refused_in_view`)."""
+    refusal names none (None; NaN once pandas 3 holds it beside strings, which passed the
+    earlier `is not None` as a change) and is counted apart (`no_cause_in_view`)."""
     return [isinstance(a, str) and a != c for a, c in zip(removed, causes, strict=True)]
 
 
@@ -156,7 +158,7 @@ def summarize_scene(df: pd.DataFrame) -> dict:
             "frames": len(cf), "frames_cause_in_view": len(seen),
             "causal_faithfulness": float(seen["changed"].mean()) if len(seen) else None,
             "causal_faithfulness_all_frames": float(cf["changed"].mean()),
-            "refused_in_view": float((~seen["pred_removed"].map(
+            "no_cause_in_view": float((~seen["pred_removed"].map(
                 lambda a: isinstance(a, str))).mean()) if len(seen) else None,
             "agent_changes_action": float(cf["agent_changes"].mean()),
             "per_cause": {c: {"frames": int((cf["cause"] == c).sum()),
@@ -171,6 +173,10 @@ def summarize_scene(df: pd.DataFrame) -> dict:
             "replay_logged_diff_max": float(np.nanmax(cf["replay_diff"].astype(float))),
             "replay_logged_diff_mean": float(np.nanmean(cf["replay_diff"].astype(float)))}
     return res
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
 
 
 def write_scene_faithfulness(out: Path, res: dict, df: pd.DataFrame,
@@ -188,11 +194,11 @@ def write_scene_faithfulness(out: Path, res: dict, df: pd.DataFrame,
                   f"{cf['frames']} frames whose cause is an actor or a red light, re-rendered "
                   f"without it (the light green); in {cf['frames_cause_in_view']} the cause "
                   f"is in view (removing it changes the frame or its previous frame).", "",
-                  f"Causal faithfulness (answer stops naming the cause, cause in view): "
-                  f"**{cf['causal_faithfulness']:.3f}**; over all these frames "
+                  f"Causal faithfulness (the answer names another cause or nothing, cause "
+                  f"in view): **{_fmt(cf['causal_faithfulness'])}**; over all these frames "
                   f"{cf['causal_faithfulness_all_frames']:.3f}; a refusal or an answer "
                   f"naming no cause is no change (in view: "
-                  f"{cf.get('refused_in_view') or 0:.3f} of them). The agent's own policy "
+                  f"{_fmt(cf.get('no_cause_in_view'))} of them). The agent's own policy "
                   f"changes its action under the same intervention on "
                   f"{cf['agent_changes_action']:.3f} of them. Replay check: mean absolute "
                   f"difference of the re-rendered frame to the logged JPEG "

@@ -623,9 +623,20 @@ def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict
     old and new calibration."""
     _, ckpt = load_checkpoint(model_dir)
     file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
+    kind = from_dict(ModelConfig, ckpt["model_config"]).kind
+    if kind != "strong":
+        raise ValueError(f"{file}: model_config.kind is {kind!r}; expected a strong model "
+                         f"(the refusal compares the question's sentence embedding)")
+    for field in ("train_config", "dataset"):
+        if not ckpt.get(field):
+            raise ValueError(f"{file}: field {field!r} is missing; expected a checkpoint "
+                             f"written by `whydrive vqa train`")
     data = Path(data or ckpt["dataset"])
     tcfg = from_dict(TrainConfig, ckpt["train_config"])
-    items = read_split(data, tcfg.split)
+    try:
+        items = read_split(data, tcfg.split)
+    except ValueError as e:
+        raise ValueError(f"{e}; expected the scene dataset {file} was trained on") from None
     new = _refusal(items, ckpt["answers"], SentenceEmbeddings())
     if new is None:
         raise ValueError(f"{data}: split {tcfg.split!r} has no scene family or no "

@@ -49,6 +49,7 @@ def bars(test: dict, para: dict, faith: dict | None, card: dict | None = None) -
         out.update(cause_agreement_agent=faith["cause_agreement"],
                    causal_faithfulness=cf.get("causal_faithfulness"),
                    causal_faithfulness_all_frames=cf.get("causal_faithfulness_all_frames"),
+                   no_cause_in_view=cf.get("no_cause_in_view"),
                    agent_changes_action=cf.get("agent_changes_action"),
                    maneuver_agreement=(faith.get("maneuver") or {}).get("agreement"),
                    mirror_swap_rate=(faith.get("maneuver") or {}).get("mirror_swap_rate"))

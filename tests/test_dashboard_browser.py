@@ -70,11 +70,13 @@ def test_page_shows_frames_answers_and_logs(server):
             "go_straight", "turn_left", "turn_right", "turn_left_at_junction",
             "turn_right_at_junction")
         row = page.locator("#log tr", has_text="What is the road ahead like?")
-        expect(row.first).to_be_visible(timeout=10_000)
+        # 30 s: with four CPU-bound jobs on this machine's two cores the page polled the log
+        # too slowly for 10 s once (the dashboard ran at 4 frames/s).
+        expect(row.first).to_be_visible(timeout=30_000)
         expect(row.first).to_contain_text(answer)
         page.click(".suggest >> nth=0")
         expect(page.locator("#log tr", has_text="Why is the car doing this?").first
-               ).to_be_visible(timeout=10_000)
+               ).to_be_visible(timeout=30_000)
         browser.close()
 
 

@@ -175,6 +175,37 @@ def test_the_words_of_a_question_do_not_give_its_answer_away():
     assert question_only_ceiling(mixed) == 0.5
 
 
+def test_counterfactual_draws_go_on_for_the_causes_that_drop_out():
+    """Most red-light frames drop out of the counterfactual set (the light's head above the
+    frame): the next round draws again for the causes short of their share, at the rate they
+    survived, and hands the share of a cause that cannot fill it to the others."""
+    from whydrive.dataset.scene_counterfactual import next_draws, water_fill
+
+    assert water_fill(9, {"a": 100, "b": 100, "c": 100}) == {"a": 3, "b": 3, "c": 3}
+    assert water_fill(9, {"a": 1.5, "b": 100, "c": 100}) == {"a": 1, "b": 4, "c": 4}
+    cands = {"lead_car": 3000, "pedestrian": 3000, "red_light": 3000}
+    none = dict.fromkeys(cands, 0)
+    first, target = next_draws(1500, cands, none, none)
+    assert first == target == dict.fromkeys(cands, 500)
+    # 1 in 5 red lights survived, every other frame did.
+    tried = dict.fromkeys(cands, 500)
+    kept = {"lead_car": 500, "pedestrian": 500, "red_light": 100}
+    again, target = next_draws(1500, cands, tried, kept)
+    assert again == {"red_light": 2000} and target == dict.fromkeys(cands, 500)
+    # Red lights are running out: what they can still give is their share, the rest goes to
+    # the others, which draw again.
+    tried = {"lead_car": 500, "pedestrian": 500, "red_light": 2500}
+    kept = {"lead_car": 500, "pedestrian": 500, "red_light": 300}
+    again, target = next_draws(1500, cands, tried, kept)
+    # (0.12 of them survive: 300 kept + 0.12 x 500 untried = 360)
+    assert target == {"red_light": 360, "lead_car": 570, "pedestrian": 570}
+    assert again == {"red_light": 500, "lead_car": 70, "pedestrian": 70}
+    # A cause none of whose frames survived draws no more; a full set draws nothing.
+    again, _ = next_draws(1500, cands, tried, {**kept, "red_light": 0})
+    assert "red_light" not in again
+    assert next_draws(3, cands, tried, dict.fromkeys(cands, 1))[0] == {}
+
+
 def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path):
     """`--counterfactual N`: training frames whose cause is an actor or a red light come
     again re-rendered without it, answered with the cause the driver's policy gives in that

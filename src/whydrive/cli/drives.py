@@ -130,7 +130,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                   counterfactual: int = typer.Option(
                       0, "--counterfactual", help="scene protocol: training frames whose "
                       "cause is an actor or a red light, added again re-rendered without "
-                      "it (its cause asked again of the driver's policy)")) -> None:
+                      "it (its cause asked again of the driver's policy)"),
+                  counterfactual_rounds: int = typer.Option(
+                      4, "--counterfactual-rounds", help="scene protocol: rounds in which "
+                      "causes short of their even share of counterfactual frames draw "
+                      "again (1: one draw)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
     from whydrive.dataset.protocols import PROTOCOLS
@@ -151,6 +155,8 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
     if counterfactual < 0 or (counterfactual and protocol != "scene"):
         _fail(f"--counterfactual is {counterfactual}, expected 0, or a number of frames with "
               f"--protocol scene")
+    if not 1 <= counterfactual_rounds <= 20:
+        _fail(f"--counterfactual-rounds is {counterfactual_rounds}, expected 1 to 20")
     if prev_offset is not None and not 0 < prev_offset <= 10:
         _fail(f"--prev-offset is {prev_offset}, expected more than 0 and at most 10 seconds")
     for d in drives:
@@ -162,6 +168,7 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                             ("boundary_extra", boundary_extra)) if v is not None}
     if counterfactual:
         kw["counterfactual"] = counterfactual
+        kw["counterfactual_rounds"] = counterfactual_rounds
     with _removed_on_failure(out):
         try:
             card = build_dataset(drives, out, BuildConfig(protocol=protocol, size=size,

@@ -75,6 +75,10 @@ class BuildConfig:
     """Scene protocol only: this many training frames whose cause is an actor or a red light
     are added again, re-rendered without that cause and asked why the car acts as it does
     (`dataset.scene_counterfactual`)."""
+    counterfactual_rounds: int = 4
+    """Counterfactual frames are drawn in up to this many rounds, each cause short of its
+    even share (most red lights drop out: the light's head above the frame) drawing again
+    from its unused candidates (`dataset.scene_counterfactual.draw`); 1 draws once."""
     prev_offset_s: float = BUILD_PREV_OFFSET_S
     """The previous frame kept beside each sample is this much earlier, whatever the drive's
     frame rate. The strong model reads the car's motion from the two frames; a model trained

@@ -197,11 +197,11 @@ def build_scene_dataset(drives, out, cfg) -> dict:
     if cfg.counterfactual > 0:
         from whydrive.dataset import scene_counterfactual as scf
 
-        picked = scf.pick(chosen[chosen.index.isin(keep)], cfg.counterfactual, rng)
         back = {src["index"]: prev_offset_frames(src["fps"], cfg.prev_offset_s)
                 for src in sources}
-        cf_frames = scf.render(picked, {src["index"]: src for src in sources}, Path(out),
-                               back, progress=True)
+        cf_frames = scf.draw(chosen[chosen.index.isin(keep)], cfg.counterfactual,
+                             {src["index"]: src for src in sources}, Path(out), back, rng,
+                             rounds=cfg.counterfactual_rounds, progress=True)
     samples = []
     key = 0
     splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]

@@ -25,8 +25,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from whydrive.dataset.scene_build import balanced_take
-
 COUNTERFACTUAL_CAUSES = ("red_light", "lead_car", "pedestrian", "parked_car")
 
 
@@ -42,27 +40,89 @@ class CounterfactualFrame:
     actor_id: int
 
 
-def pick(chosen: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
-    """Up to `n` of the training frames (`chosen`: those the dataset keeps) whose cause an
-    intervention can take away, as even over those causes as the drives allow. Fewer come
-    out of `render`, which leaves out frames whose relabelling is undefined or whose
-    picture the intervention does not change."""
-    ok = chosen[(chosen["split"] == "train") & chosen["cause_asked"].astype(bool)
-                & chosen["cause"].isin(COUNTERFACTUAL_CAUSES)
-                & (chosen["cause_actor_id"] >= 0)]
+def eligible(chosen: pd.DataFrame) -> pd.DataFrame:
+    """The training frames (`chosen`: those the dataset keeps) whose cause an intervention
+    can take away."""
+    return chosen[(chosen["split"] == "train") & chosen["cause_asked"].astype(bool)
+                  & chosen["cause"].isin(COUNTERFACTUAL_CAUSES)
+                  & (chosen["cause_actor_id"] >= 0)]
+
+
+def water_fill(budget: int, room: dict[str, float]) -> dict[str, int]:
+    """`budget` shared out over the keys as evenly as each key's `room` allows."""
+    out, left = {}, budget
+    keys = sorted(room, key=lambda k: (room[k], k))
+    for n, k in enumerate(keys):
+        take = min(left // (len(keys) - n), int(room[k]))
+        out[k] = take
+        left -= take
+    return out
+
+
+def next_draws(n: int, candidates: dict[str, int], tried: dict[str, int],
+               kept: dict[str, int]) -> tuple[dict[str, int], dict[str, int]]:
+    """One round of `draw`: how many more candidates each cause draws, and each cause's
+    share of the `n` frames. A cause's room is what it has kept plus what its untried
+    candidates would give at its survival rate so far (all of them before any is tried);
+    the shares fill that room evenly, and a cause short of its share draws enough to fill
+    it at that rate. A cause none of whose tried candidates survived draws no more."""
+    rate = {c: kept[c] / tried[c] if tried[c] else 1.0 for c in candidates}
+    room = {c: kept[c] + rate[c] * (candidates[c] - tried[c]) for c in candidates}
+    target = water_fill(n, room)
+    draws = {}
+    for c in sorted(candidates):
+        need = target[c] - kept[c]
+        if need > 0 and rate[c] > 0 and tried[c] < candidates[c]:
+            draws[c] = min(candidates[c] - tried[c], int(np.ceil(need / rate[c])))
+    return draws, target
+
+
+def draw(chosen: pd.DataFrame, n: int, sources: dict[int, dict], root: Path,
+         prev_frames: dict[int, int], rng: np.random.Generator, rounds: int = 4,
+         progress: bool = False) -> list[CounterfactualFrame]:
+    """Up to `n` counterfactual frames from the training frames `chosen`, as even over the
+    causes removed as the drives allow, counted after rendering.
+
+    Many candidates drop out in `render`: at the stop line the ego's light head is above
+    the frame, so switching it green changes nothing the camera sees, and 5 of 6 red-light
+    frames drawn were left out (111 red lights among 1,188 frames from 2,000 draws).
+    So the draw goes in rounds: each cause's share is set from what its candidates can
+    still give at the survival rate seen so far, and the causes short of their share draw
+    again from their unused candidates. `rounds=1` is a single even draw."""
+    ok = eligible(chosen)
     if ok.empty or n <= 0:
-        return ok.iloc[:0]
-    idx = balanced_take(list(ok["cause"]), n, rng)
-    return ok.iloc[idx]
+        return []
+    order = {c: list(rng.permutation(ok.index[ok["cause"] == c].to_numpy()))
+             for c in sorted(set(ok["cause"]))}
+    tried = dict.fromkeys(order, 0)
+    kept: dict[str, list[CounterfactualFrame]] = {c: [] for c in order}
+    for _ in range(max(1, rounds)):
+        counts = {c: len(v) for c, v in kept.items()}
+        draws, target = next_draws(n, {c: len(v) for c, v in order.items()}, tried, counts)
+        if not draws:
+            break
+        picked = ok.loc[[i for c in sorted(draws) for i in
+                         order[c][tried[c]:tried[c] + draws[c]]]]
+        for c, k in draws.items():
+            tried[c] += k
+        room_left = {c: target[c] - counts[c] for c in order}
+        for f in render(picked, sources, root, prev_frames, progress=progress,
+                        limit=room_left, rng=rng):
+            kept[f.removed].append(f)
+    return [f for c in sorted(kept) for f in kept[c]]
 
 
 def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
-           prev_frames: dict[int, int], progress: bool = False) -> list[CounterfactualFrame]:
+           prev_frames: dict[int, int], progress: bool = False,
+           limit: dict[str, int] | None = None,
+           rng: np.random.Generator | None = None) -> list[CounterfactualFrame]:
     """Replay each picked frame's episode, render it and its previous frame without the
     cause, write both as JPEGs under `root/images` and relabel the cause. Left out: frames
     whose relabelling is undefined (`vqa.counterfactual.relabelled_cause`) and those whose
     picture (the frame and its previous frame) the intervention leaves unchanged. `sources`
-    and `prev_frames` (frames back to the previous frame) by drive index."""
+    and `prev_frames` (frames back to the previous frame) by drive index. With `limit`, at
+    most that many frames per cause removed are kept, the episodes taken in an order
+    shuffled by `rng` so that no drive is cut first."""
     from PIL import Image
     from tqdm import tqdm
 
@@ -72,6 +132,9 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
 
     out: list[CounterfactualFrame] = []
     groups = list(picked.groupby(["drive", "episode"]))
+    if rng is not None:
+        groups = [groups[i] for i in rng.permutation(len(groups))]
+    left = dict(limit) if limit is not None else None
     for (d, ep), g in tqdm(groups, disable=not progress, desc="counterfactual frames"):
         path = sources[int(d)]["path"]
         quality = drive_config_of(DriveLog(path).info, where=f"{path}: meta config").jpeg_quality
@@ -101,6 +164,10 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                 # The cause is not in the picture (a light's head above the frame at the
                 # stop line): the same image would get another answer.
                 continue
+            if left is not None:
+                if left.get(iv.hazard, 0) <= 0:
+                    continue
+                left[iv.hazard] -= 1
             names = []
             for f in (int(r.frame), prev):
                 name = (f"images/{r.town}/cf_d{d}_e{int(ep):06d}_{f:06d}_{iv.hazard}"

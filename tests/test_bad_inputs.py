@@ -433,6 +433,9 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
     ("eval-data-no-rows", ["vqa", "evaluate", "--model", MODEL, "--data", f"{B}/ds-empty",
                            "--split", "train"], ("ds-empty/train.csv", "no rows")),
     ("eval-split-missing", ["vqa", "evaluate", "--model", MODEL, "--data", DS], "'test'"),
+    ("eval-train-data-missing", ["vqa", "evaluate", "--model", MODEL, "--data", DS, "--split",
+                                 "train", "--train-data", f"{B}/absent"],
+     ("--train-data", "absent")),
     ("eval-out-is-file", ["vqa", "evaluate", "--model", MODEL, "--data", DS, "--split", "train",
                           "--out", f"{B}/afile"], ("afile", "is a file")),
     # vqa crossval

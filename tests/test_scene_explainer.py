@@ -254,6 +254,26 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
     res = json.loads(r.output.strip().splitlines()[-1])
     assert "per_family" in res and "grounding" in res and "cause_confusion" in res
     assert (tmp_path / "rep" / "report.md").read_text().count("| ") > 10
+    # On another machine the dataset a model names is often absent (a committed model's
+    # runs/...): its majority answers then come from --train-data, with a clear word if not.
+    import shutil
+
+    import torch
+
+    moved = tmp_path / "moved"
+    shutil.copytree(scene_model, moved)
+    ck = torch.load(moved / "model.pt", weights_only=False)
+    ck["dataset"] = str(tmp_path / "gone")
+    torch.save(ck, moved / "model.pt")
+    args = ["vqa", "evaluate", "--model", str(moved), "--data", str(ds), "--no-baselines",
+            "--json"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2 and "--train-data" in r.output and "gone" in r.output, r.output
+    r = CliRunner().invoke(app, [*args, "--train-data", str(ds)])
+    assert r.exit_code == 0, r.output
+    again = json.loads(r.output.strip().splitlines()[-1])
+    assert {f: v["majority"] for f, v in again["per_family"].items()} == \
+        {f: v["majority"] for f, v in res["per_family"].items()}
     r = CliRunner().invoke(app, ["vqa", "faithfulness", "--model", str(scene_model),
                                  "--drives", str(drives[1]), "--protocol", "scene",
                                  "--every", "4", "--json", "--out", str(tmp_path / "f")])

@@ -197,32 +197,43 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
                  split: str = typer.Option("test", "--split"),
                  out: Path = typer.Option(None, "--out", help="report directory"),
                  baselines: bool = typer.Option(True, "--baselines/--no-baselines"),
+                 train_data: Path = typer.Option(
+                     None, "--train-data", show_default="the dataset the model names",
+                     help="the model's training data (for the baselines, and a scene "
+                     "dataset's majority answers), where it is elsewhere or was rebuilt"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """Accuracy, per category (Table III), confusion, CI, ECE and baselines; a report."""
     _split_rows(data, split)
     if out is not None:
         _out_dir("--out", out)
     ckpt = _vqa_checkpoint(model)
-    if baselines:
-        # The baselines are trained on the model's own training split: check it now, not
-        # after the model has been scored.
-        from whydrive.dataset.layout import read_split_rows
-
-        train_split = (ckpt.get("train_config") or {}).get("split", "train")
-        try:
-            read_split_rows(Path(str(ckpt.get("dataset"))), train_split)
-        except ValueError as e:
-            _fail(f"{model}: its baselines need the training data it names, and {e}; give "
-                  f"--no-baselines to skip them")
-    _torch_setup()
-    from whydrive.vqa.evaluate import evaluate_vqa
-    from whydrive.vqa.scene_eval import evaluate_scene, is_scene_dataset
+    from whydrive.dataset.layout import read_split_rows
+    from whydrive.vqa.scene_eval import is_scene_dataset
 
     scene = is_scene_dataset(data)
+    if baselines or scene:
+        # The baselines are trained on the model's own training split, and a scene
+        # dataset's majority answers are its training split's: check it now, not after the
+        # model has been scored.
+        train_split = (ckpt.get("train_config") or {}).get("split", "train")
+        tdata = train_data or Path(str(ckpt.get("dataset")))
+        try:
+            read_split_rows(tdata, train_split)
+        except ValueError as e:
+            named = "--train-data" if train_data else "the training data it names"
+            skip = "" if scene else "; give --no-baselines to skip them"
+            _fail(f"{model}: its {'baselines and ' if baselines else ''}majority answers need "
+                  f"{named}, and {e}; give --train-data with its training split (a rebuild "
+                  f"of the same dataset){skip}")
+    _torch_setup()
+    from whydrive.vqa.evaluate import evaluate_vqa
+    from whydrive.vqa.scene_eval import evaluate_scene
+
     with _removed_on_failure(out):
         try:
             res = (evaluate_scene if scene else evaluate_vqa)(
-                model, data, split, out, baselines=baselines, progress=not as_json)
+                model, data, split, out, baselines=baselines, train_data=train_data,
+                progress=not as_json)
         except ValueError as e:
             _fail(str(e))
     keys = ("n", "accuracy", "per_category", "confusion", "ci95", "ece", "baselines",

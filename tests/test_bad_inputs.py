@@ -607,6 +607,15 @@ def test_train_init_goes_on_from_the_checkpoint(ws, tmp_path):
     assert ckpt["train_config"]["init"] == str(start)
     kept = json.loads(result.stdout.splitlines()[-1])["best_epoch"]  # a list for >1 heads
     assert ckpt["members"] == first["members"] == 1 and kept in (-1, 0)
+    # The start's own validation scores are kept, to compare its epochs against.
+    start_scores = ckpt["start_scores"]
+    assert 0 <= start_scores["val_accuracy"] <= 1 and start_scores["val_loss"] > 0
+    if kept == 0:
+        assert ckpt["history"][0]["val_accuracy"] >= start_scores["val_accuracy"] - 1e-5 or \
+            ckpt["train_config"]["select"] == "loss"
+    assert "start_scores" in json.loads((tmp_path / "m" / "config.json").read_text())
+    printed = json.loads(result.stdout.splitlines()[-1])
+    assert printed["start_val_accuracy"] == start_scores["val_accuracy"]
 
 
 # ---- a real terminal ----------------------------------------------------------------------

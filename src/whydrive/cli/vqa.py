@@ -187,7 +187,13 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         val = kept(ckpt["history"], epoch)
     else:
         val = [kept(h, e) for h, e in zip(ckpt["history"], epoch, strict=True)]
+    start = ckpt.get("start_scores")
+    if isinstance(start, list):
+        start = [s.get("val_accuracy") for s in start]
+    elif start is not None:
+        start = start.get("val_accuracy")
     typer.echo(json.dumps({"out": str(out), "best_epoch": epoch, "val_accuracy": val,
+                           **({"start_val_accuracy": start} if start is not None else {}),
                            "temperature": ckpt["temperature"]}))
 
 

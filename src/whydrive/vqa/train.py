@@ -386,10 +386,10 @@ def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
 
 
 def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],
-         tcfg: TrainConfig, seed: int, desc: str, progress: bool
-         ) -> tuple[nn.Module, list[dict], int]:
+         tcfg: TrainConfig, seed: int, desc: str, progress: bool,
+         start_scores: list[dict] | None = None) -> tuple[nn.Module, list[dict], int]:
     """Train one model in place; returns it (at its best validation epoch), its history and
-    that epoch."""
+    that epoch (-1: the `--init` start, whose validation scores go to `start_scores`)."""
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     rng = random.Random(seed)
     def score(lg: torch.Tensor, tg: torch.Tensor) -> tuple[float, float]:
@@ -409,6 +409,7 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
         loss, acc = score(*_logits(model, batcher, val_ex, by_frame=tcfg.group_by_frame))
         best = {"score": worse({"val_loss": loss, "val_accuracy": acc}), "epoch": -1,
                 "state": {k: v.clone() for k, v in model.state_dict().items()}}
+        start = {"val_loss": loss, "val_accuracy": acc}
     history = []
     groups: dict[str, list[int]] = {}
     for k, e in enumerate(train_ex):
@@ -462,6 +463,8 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
             break
     if best["state"] is not None:  # (None: no epoch at all)
         model.load_state_dict(best["state"])
+    if start_scores is not None and tcfg.init and val_ex:
+        start_scores.append(start)
     return model, history, best["epoch"]
 
 
@@ -524,7 +527,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
     starts = (_init_weights(start_model, start, tcfg.init, mcfg, answers, data)
               if start else None)
-    fitted = []
+    fitted, start_scores = [], []
     for k in range(tcfg.members):
         if k:
             torch.manual_seed(tcfg.seed + k)
@@ -544,7 +547,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         torch.set_num_threads(1)
         try:
             fitted.append(_fit(model, batcher, train_ex, val_ex, tcfg, tcfg.seed + k, desc,
-                               progress))
+                               progress, start_scores))
         finally:
             torch.set_num_threads(threads)
     if tcfg.members == 1:
@@ -569,6 +572,9 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
                            for k, v in model.state_dict().items()},
             "weights_dtype": "float16",
             "history": history, "best_epoch": best_epoch, "members": tcfg.members,
+            # What the --init start scored on this validation split before any epoch.
+            **({"start_scores": start_scores if tcfg.members > 1 else start_scores[0]}
+               if start_scores else {}),
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
             "frame_hw": list(frame_hw), "refusal": _refusal(items, answers, sentences),
             "protocol": _dataset_info(data).get("protocol"),
@@ -581,7 +587,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         (out / "config.json").write_text(json.dumps(
             {k: ckpt[k] for k in ("format", "version", "model_config", "train_config", "seed",
                                   "temperature", "best_epoch", "members", "dataset",
-                                  "prev_offset_s", "history")},
+                                  "prev_offset_s", "history", "start_scores") if k in ckpt},
             indent=1))
     return ckpt
 

@@ -64,12 +64,17 @@ def cause_frames(drives: list[str | Path], every: int, prev_offset_s: float) -> 
     return pd.DataFrame(rows)
 
 
+def names_a_cause(answer) -> bool:
+    """Whether an answer's cause (`cause_of_answer`) names one: a refusal's is None, NaN once
+    pandas 3 holds it beside strings (which passed an `is not None` test)."""
+    return isinstance(answer, str)
+
+
 def answer_changed(removed, causes) -> list[bool]:
     """Per frame: does the cause named with the cause removed differ from the logged one?
     Only an answer that names another cause (or "nothing") has changed its explanation; a
-    refusal names none (None; NaN once pandas 3 holds it beside strings, which passed the
-    earlier `is not None` as a change) and is counted apart (`no_cause_in_view`)."""
-    return [isinstance(a, str) and a != c for a, c in zip(removed, causes, strict=True)]
+    refusal names none and is counted apart (`no_cause_in_view`)."""
+    return [names_a_cause(a) and a != c for a, c in zip(removed, causes, strict=True)]
 
 
 def _ask(ex: Explainer, frames, prevs, questions) -> tuple[list[str | None], np.ndarray]:
@@ -158,8 +163,8 @@ def summarize_scene(df: pd.DataFrame) -> dict:
             "frames": len(cf), "frames_cause_in_view": len(seen),
             "causal_faithfulness": float(seen["changed"].mean()) if len(seen) else None,
             "causal_faithfulness_all_frames": float(cf["changed"].mean()),
-            "no_cause_in_view": float((~seen["pred_removed"].map(
-                lambda a: isinstance(a, str))).mean()) if len(seen) else None,
+            "no_cause_in_view": float((~seen["pred_removed"].map(names_a_cause)).mean())
+            if len(seen) else None,
             "agent_changes_action": float(cf["agent_changes"].mean()),
             "per_cause": {c: {"frames": int((cf["cause"] == c).sum()),
                               "in_view": int((seen["cause"] == c).sum()),

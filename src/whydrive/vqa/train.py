@@ -386,10 +386,11 @@ def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
 
 
 def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],
-         tcfg: TrainConfig, seed: int, desc: str, progress: bool,
-         start_scores: list[dict] | None = None) -> tuple[nn.Module, list[dict], int]:
-    """Train one model in place; returns it (at its best validation epoch), its history and
-    that epoch (-1: the `--init` start, whose validation scores go to `start_scores`)."""
+         tcfg: TrainConfig, seed: int, desc: str, progress: bool
+         ) -> tuple[nn.Module, list[dict], int, dict | None]:
+    """Train one model in place; returns it (at its best validation epoch), its history,
+    that epoch (-1: the `--init` start) and the start's validation scores (None without
+    `--init`)."""
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     rng = random.Random(seed)
     def score(lg: torch.Tensor, tg: torch.Tensor) -> tuple[float, float]:
@@ -403,6 +404,7 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
         return row["val_loss"] if tcfg.select == "loss" or not val_ex else -row["val_accuracy"]
 
     best = {"score": float("inf"), "epoch": -1, "state": None}
+    start = None
     if tcfg.init and val_ex:
         # Fine-tuning: the start is a candidate too, so that training never leaves a model
         # worse on validation than the one it began from.
@@ -463,9 +465,7 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
             break
     if best["state"] is not None:  # (None: no epoch at all)
         model.load_state_dict(best["state"])
-    if start_scores is not None and tcfg.init and val_ex:
-        start_scores.append(start)
-    return model, history, best["epoch"]
+    return model, history, best["epoch"], start
 
 
 def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainConfig,
@@ -527,7 +527,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
     starts = (_init_weights(start_model, start, tcfg.init, mcfg, answers, data)
               if start else None)
-    fitted, start_scores = [], []
+    fitted = []
     for k in range(tcfg.members):
         if k:
             torch.manual_seed(tcfg.seed + k)
@@ -547,11 +547,12 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         torch.set_num_threads(1)
         try:
             fitted.append(_fit(model, batcher, train_ex, val_ex, tcfg, tcfg.seed + k, desc,
-                               progress, start_scores))
+                               progress))
         finally:
             torch.set_num_threads(threads)
+    start_scores = [f[3] for f in fitted if f[3] is not None]
     if tcfg.members == 1:
-        model, history, best_epoch = fitted[0]
+        model, history, best_epoch, _ = fitted[0]
     else:
         model = Ensemble([f[0] for f in fitted])
         history, best_epoch = [f[1] for f in fitted], [f[2] for f in fitted]

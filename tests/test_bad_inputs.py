@@ -391,6 +391,8 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
      "--model"),
     ("train-encoder", ["vqa", "train", "--data", DS, "--image-encoder", "resnet", "--out",
                        f"{G}/m2"], "--image-encoder"),
+    ("train-count-cells-paper", ["vqa", "train", "--data", DS, "--model", "paper",
+                                 "--count-cells", "--out", f"{G}/m2"], "--count-cells"),
     ("train-vgg-weights", ["vqa", "train", "--data", DS, "--vgg-weights", f"{B}/absent.pth",
                            "--out", f"{G}/m2"], "--vgg-weights"),
     ("train-lr-negative", ["vqa", "train", "--data", DS, "--lr", "-0.1", "--out", f"{G}/m2"],

@@ -433,3 +433,85 @@ def test_fine_cells_keep_the_stride_16_grid_and_point_on_it(scene, tmp_path):
     b = {"qvec": torch.nn.functional.normalize(torch.randn(2, 384), dim=1),
          "grid": 6 * torch.rand(2, 1728, 4, 7), "prev_grid": 6 * torch.rand(2, 1728, 4, 7)}
     assert (head(b) - model(b)).abs().max() < 1e-4
+
+
+def test_colour_maxima_keep_one_lit_lamp_in_its_cell():
+    """A 2-pixel red or green lamp on grey keeps its hue in its own stride-16 cell and
+    nowhere else; the +s16c encoder is the +s16 one with those maps packed after it, through
+    torch and ONNX Runtime alike."""
+    import torch
+
+    from whydrive.vqa.encoders import (
+        COLOUR_CHANNELS,
+        colour_maxima,
+        make_image_encoder,
+        unpack_fine,
+    )
+    from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
+
+    frame = np.full((128, 224, 3), 110, dtype=np.uint8)
+    frame[20:22, 70:72] = (240, 30, 20)  # a red lamp in cell (1, 4)
+    frame[100:102, 200:202] = (20, 220, 60)  # a green one in cell (6, 12)
+    enc = make_image_encoder("efficientnet-lite0+s16c", (128, 224))
+    maps = colour_maxima(enc.preprocess([frame]))[0]
+    assert maps.shape == (COLOUR_CHANNELS, 8, 14)
+    red, green = maps[0], maps[1]
+    assert red[1, 4] > 1.0 and green[6, 12] > 1.0
+    red[1, 4], green[6, 12] = 0, 0
+    assert red.max() < 1e-6 and green.max() < 1e-6  # grey has no excess of any primary
+    plain = make_image_encoder("efficientnet-lite0+s16", (128, 224))
+    _, g = enc.encode([frame])
+    _, gp = plain.encode([frame])
+    assert g.shape == (1, 1280 + 4 * (112 + COLOUR_CHANNELS), 4, 7) and enc.channels == g.shape[1]
+    assert torch.equal(g[:, :gp.shape[1]], gp)
+    _, f = unpack_fine(g)
+    assert torch.allclose(f[0, 112:], colour_maxima(enc.preprocess([frame]))[0])
+    _, g_onnx = make_runtime_image_encoder("efficientnet-lite0+s16c", (128, 224),
+                                           runtime="onnx").encode([frame])
+    assert (g_onnx - g).abs().max() < 1e-3
+
+
+def test_counting_pathway_sums_cells_that_follow_the_count():
+    """On grids where the answer is how many of 8 cells are lit (0-3), a strong model with
+    `count_cells` answers, and its count maps' totals rise with the number of lit cells
+    (seeded; a few seconds). (The layout pathway can count 8 cells by itself; the test is
+    that the maps are per-cell scores summed, not that they beat it here.)"""
+    import torch
+
+    from whydrive.vqa.models import COUNT_MAPS, ModelConfig, StrongVQA
+
+    def data(n: int, seed: int) -> tuple[dict, torch.Tensor]:
+        g = torch.Generator().manual_seed(seed)
+        k = torch.randint(0, 4, (n,), generator=g)
+        grid = 0.1 * torch.randn(n, 8, 2, 4, generator=g)
+        for i in range(n):
+            cells = torch.randperm(8, generator=g)[:k[i]]
+            grid[i, 0].view(-1)[cells] += 2.0
+        return {"qvec": torch.ones(n, 16), "grid": grid, "prev_grid": grid}, k
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="strong", use_prev_frame=False, count_cells=True)
+    model = StrongVQA(cfg, 8, (2, 4), 16, 4, dim=64)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    x, y = data(2048, 0)
+    for _ in range(6):
+        for i in range(0, 2048, 64):
+            b = {k: v[i:i + 64] for k, v in x.items()}
+            loss = torch.nn.functional.cross_entropy(model(b), y[i:i + 64])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    model.eval()
+    xt, yt = data(1024, 1)
+    with torch.no_grad():
+        out = model.outputs(xt)
+    assert float((out["logits"].argmax(1) == yt).float().mean()) > 0.9
+    assert out["count_map"].shape == (1024, COUNT_MAPS, 8)
+    total = out["count_map"].sum(2)
+    r = max(float(torch.corrcoef(torch.stack([total[:, j], yt.float()]))[0, 1])
+            for j in range(COUNT_MAPS))
+    assert r > 0.9
+    with torch.no_grad():
+        plain = StrongVQA(ModelConfig(kind="strong", use_prev_frame=False), 8, (2, 4), 16, 4,
+                          dim=64).outputs(xt)
+    assert "count_map" not in plain

@@ -34,7 +34,8 @@ def _torch_setup() -> None:
 
 MODEL_KINDS = ("paper", "strong")
 IMAGE_ENCODERS = ("efficientnet-lite2", "efficientnet-lite0", "efficientnet-lite2+s16",
-                  "efficientnet-lite0+s16", "vgg19")
+                  "efficientnet-lite0+s16", "efficientnet-lite2+s16c",
+                  "efficientnet-lite0+s16c", "vgg19")
 MIN_INPUT_SIDE = 32
 """The image encoders' stride: a smaller input gives no grid cell."""
 
@@ -86,6 +87,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               augment: int = typer.Option(0, "--augment", help="augmented versions of each "
                                           "training frame (colour jitter, crop, blur, JPEG), "
                                           "one drawn per frame and epoch"),
+              count_cells: bool = typer.Option(False, "--count-cells", help="strong: add the "
+                                               "counting pathway (sigmoid scores per grid "
+                                               "cell, summed)"),
               init: Path = typer.Option(None, "--init", help="checkpoint to go on training "
                                         "from (its model config and weights; the start is "
                                         "scored first and kept if no epoch beats it)")
@@ -124,10 +128,15 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         kw["input_hw"] = (int(parts[0]), int(parts[1]))
     if image_encoder:
         _choice("--image-encoder", image_encoder, IMAGE_ENCODERS)
-        if model != "strong" and image_encoder.endswith("+s16"):
+        if model != "strong" and image_encoder.endswith(("+s16", "+s16c")):
             _fail(f"--image-encoder {image_encoder} is for --model strong (its attention "
                   f"runs over the stride-16 cells); the {model} model pools the grid")
         kw["image_encoder"] = image_encoder
+    if count_cells:
+        if model != "strong":
+            _fail(f"--count-cells is for --model strong (it sums scores over the attention's "
+                  f"grid cells); the {model} model pools the grid")
+        kw["count_cells"] = True
     if vgg_weights:
         if not vgg_weights.is_file():
             _fail(f"--vgg-weights {vgg_weights}: no such file; expected torchvision's vgg19 "
@@ -142,7 +151,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     if init is not None:
         given = [f for f, v in (("--image-encoder", image_encoder),
                                 ("--vgg-weights", vgg_weights), ("--crop-top", crop_top),
-                                ("--input-hw", input_hw)) if v is not None]
+                                ("--input-hw", input_hw),
+                                ("--count-cells", count_cells or None)) if v is not None]
         if given:
             _fail(f"--init {init} brings its own model config; drop {', '.join(given)}")
         start_file = init / "model.pt" if init.is_dir() else init

@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 from torch import nn
 
@@ -34,6 +35,29 @@ LITE_CHANNELS = 1280
 FINE_SUFFIX = "+s16"
 """An EfficientNet-Lite encoder named with this suffix (`efficientnet-lite0+s16`) also keeps
 its last stride-16 block, packed into the stride-32 grid (`pack_fine`)."""
+COLOUR_SUFFIX = "+s16c"
+"""`FINE_SUFFIX` plus `colour_maxima` as extra stride-16 channels (`efficientnet-lite0+s16c`)."""
+COLOUR_CHANNELS = 4
+
+
+def is_fine(name: str) -> bool:
+    """Whether an image encoder's name asks for the stride-16 grid (with or without colour)."""
+    return name.endswith((FINE_SUFFIX, COLOUR_SUFFIX))
+
+
+def colour_maxima(x: torch.Tensor, stride: int = 16) -> torch.Tensor:
+    """(B, 3, H, W) normalised RGB -> (B, COLOUR_CHANNELS, H/stride, W/stride): per cell the
+    largest red, green and amber excess over the other primaries, and the largest value.
+
+    A traffic light's lit lamp is 2-3 pixels of the encoder's input at 30 m; ImageNet
+    features at stride 16 blur it into its cell and keep its shape better than its hue (the
+    frozen model read red as green in a third of test frames). A maximum keeps one bright
+    pixel's colour whole, as the colour-opponent cells of a retina do."""
+    r, g, b = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+    maps = torch.cat([F.relu(r - torch.maximum(g, b)), F.relu(g - torch.maximum(r, b)),
+                      F.relu(torch.minimum(r, g) - b), torch.maximum(torch.maximum(r, g), b)],
+                     dim=1)
+    return F.max_pool2d(maps, stride)
 
 
 def pack_fine(coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
@@ -121,7 +145,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
     land inside its box."""
 
     def __init__(self, variant: str = "lite2", input_hw: tuple[int, int] = (192, 256),
-                 fine: bool = False) -> None:
+                 fine: bool = False, colour: bool = False) -> None:
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -140,7 +164,10 @@ class EfficientNetLiteEncoder(ImageEncoder):
         self.net = net.eval().to(memory_format=torch.channels_last)
         for p in self.net.parameters():
             p.requires_grad_(False)
-        self.name = f"efficientnet-{variant}" + (FINE_SUFFIX if fine else "")
+        fine = fine or colour
+        self.colour = colour
+        self.name = f"efficientnet-{variant}" + (COLOUR_SUFFIX if colour else
+                                                  FINE_SUFFIX if fine else "")
         self.input_hw = tuple(input_hw)
         self.fine_block = -1
         self.channels = LITE_CHANNELS
@@ -152,17 +179,21 @@ class EfficientNetLiteEncoder(ImageEncoder):
             total = 2 * np.cumprod(strides)  # the stem has stride 2
             self.fine_block = int(np.nonzero(total == 16)[0][-1])
             self.channels += 4 * self.net._blocks[self.fine_block]._block_args.output_filters
+            self.channels += 4 * COLOUR_CHANNELS if colour else 0
 
     def grid(self, x: torch.Tensor) -> torch.Tensor:
         if self.fine_block < 0:
             return self.net.extract_features(x)
         n = self.net
+        colour = colour_maxima(x) if self.colour else None
         x = n._swish(n._bn0(n._conv_stem(x)))
         fine = x
         for i, block in enumerate(n._blocks):  # frozen, in eval: no drop-connect
             x = block(x)
             if i == self.fine_block:
                 fine = x
+        if colour is not None:
+            fine = torch.cat([fine, colour], dim=1)
         return pack_fine(n._swish(n._bn1(n._conv_head(x))), fine)
 
 
@@ -230,15 +261,17 @@ def make_image_encoder(name: str, input_hw: tuple[int, int], weights: str | None
                        crop_top: float = 0.0) -> ImageEncoder:
     if not 0.0 <= crop_top < 1.0:
         raise ValueError(f"crop_top is {crop_top}, expected a share in [0, 1)")
-    base = name.removesuffix(FINE_SUFFIX)
+    base = name.removesuffix(COLOUR_SUFFIX).removesuffix(FINE_SUFFIX)
     if base in ("efficientnet-lite2", "efficientnet-lite0"):
         enc: ImageEncoder = EfficientNetLiteEncoder(base.split("-")[1], input_hw,
-                                                    fine=name != base)
+                                                    fine=name != base,
+                                                    colour=name.endswith(COLOUR_SUFFIX))
     elif name == "vgg19":
         enc = VGG19Encoder(weights, input_hw)
     else:
         raise ValueError(f"image encoder is {name!r}, expected efficientnet-lite2, "
-                         f"efficientnet-lite0 (either with {FINE_SUFFIX}) or vgg19")
+                         f"efficientnet-lite0 (either with {FINE_SUFFIX} or {COLOUR_SUFFIX}) "
+                         f"or vgg19")
     enc.crop_top = float(crop_top)
     return enc
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from whydrive.vqa.encoders import FINE_SUFFIX, LITE_CHANNELS, LSTMQuestionEncoder, unpack_fine
+from whydrive.vqa.encoders import LITE_CHANNELS, LSTMQuestionEncoder, is_fine, unpack_fine
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,12 @@ class ModelConfig:
     first attention glimpse is trained to point at it (the dataset's `Box`), a box head
     regresses its box from each grid cell, and an objectness head says whether the answer
     is about an object at all (`vqa.grounding`)."""
+    count_cells: bool = False
+    """strong only: a counting pathway beside the attention. Softmax attention averages
+    the cells it looks at, so one car and three cars read alike; each cell instead gets a
+    question-conditioned sigmoid score and the scores are summed over the grid, an
+    unnormalised count the head can read (the sigmoid-attention counting baseline of Zhang,
+    Hare and Prugel-Bennett, ICLR 2018)."""
 
     @property
     def reads_prev_frame(self) -> bool:
@@ -60,7 +66,7 @@ class ModelConfig:
         """strong only: the encoder packs a stride-16 grid beside its stride-32 one
         (`efficientnet-lite0+s16`); attention, pointer and box head then work on the finer
         cells."""
-        return self.kind == "strong" and self.image_encoder.endswith(FINE_SUFFIX)
+        return self.kind == "strong" and is_fine(self.image_encoder)
 
     def pointer_hw(self, grid_hw: tuple[int, int]) -> tuple[int, int]:
         """The cells the attention and the pointer run over, for an encoder grid of
@@ -156,6 +162,11 @@ class QuestionAttention(nn.Module):
         return torch.flatten(torch.einsum("bgp,bdp->bgd", a, v), 1), s, h
 
 
+COUNT_MAPS = 2
+"""Count maps of the counting pathway: two, so that one can follow what the question asks
+to count while the other is free for what tells it apart (a car ahead against one parked)."""
+
+
 class StrongVQA(nn.Module):
     def __init__(self, cfg: ModelConfig, image_channels: int, grid_hw: tuple[int, int],
                  q_dim: int, n_answers: int, dim: int = 512) -> None:
@@ -175,6 +186,13 @@ class StrongVQA(nn.Module):
         if cfg.use_prev_frame:
             self.motion = GridReducer(image_channels, 16, cells, dim // 2)
             v_dim += dim // 2
+        if cfg.count_cells:
+            self.counter = nn.Conv1d(self.attention.v.out_channels, COUNT_MAPS, 1)
+            # Start near zero cells counted: a sum over hundreds of cells at sigmoid(0)
+            # would swamp the head on the first steps.
+            nn.init.constant_(self.counter.bias, -6.0)
+            self.count_proj = nn.Sequential(nn.Linear(2 * COUNT_MAPS, dim // 4), nn.ReLU())
+            v_dim += dim // 4
         self.v_proj = nn.Sequential(nn.Linear(v_dim, dim), nn.ReLU())
         if cfg.grounding:
             # Each cell predicts the object's box relative to itself (FCOS-style), so any
@@ -195,7 +213,8 @@ class StrongVQA(nn.Module):
         (B, P, 4): each cell's box of the object (dx, dy of its centre from the cell's
         centre, log width, log height; grid cells), `objectness` (B,): the logit that the
         answer is about an object in the frame. With the image also `attention` (B, G, P):
-        each glimpse's weights over the grid cells, where the answer looked."""
+        each glimpse's weights over the grid cells, where the answer looked; with `count_cells`
+        also `count_map` (B, COUNT_MAPS, P), each cell's share of the count."""
         qv = batch["qvec"] if self.cfg.use_question else \
             self.null_question.expand(batch["qvec"].shape[0], -1)
         q = self.q_proj(qv)
@@ -214,6 +233,11 @@ class StrongVQA(nn.Module):
             attended, scores, h = self.attention.attend(cells, q)
             out["attention"] = torch.softmax(scores, dim=2)
             parts = [layout, attended] + ([motion] if motion is not None else [])
+            if self.cfg.count_cells:
+                c = torch.sigmoid(self.counter(h))  # (B, COUNT_MAPS, P)
+                n = c.sum(dim=2)
+                parts.append(self.count_proj(torch.cat([n, torch.log1p(n)], dim=1)))
+                out["count_map"] = c
             v = self.v_proj(torch.cat(parts, dim=1))
             if self.cfg.grounding:
                 out["ground"] = scores[:, 0]

@@ -44,6 +44,7 @@ from whydrive.vqa.encoders import (
     EfficientNetLiteEncoder,
     ImageEncoder,
     SentenceEmbeddings,
+    colour_maxima,
     make_image_encoder,
     minilm,
     pack_fine,
@@ -313,9 +314,12 @@ class OnnxImageEncoder:
                                                              dtype=np.uint8)}
         was_training = encoder.net.training
         graph = _ImageGraph(encoder)
-        # pack_fine is a function, not a layer: its source goes into the key by hand.
+        # pack_fine and colour_maxima are functions, not layers: their source goes into the
+        # key by hand.
         key = weights_key(f"{self.cache_name}|{LITE_MEAN}|{LITE_STD}|"
-                          f"{inspect.getsource(pack_fine)}", graph, "efficientnet-lite-pytorch")
+                          f"{inspect.getsource(pack_fine)}"
+                          f"{inspect.getsource(colour_maxima) if encoder.colour else ''}",
+                          graph, "efficientnet-lite-pytorch")
         self.graph = CachedGraph(self.cache_name, key, graph, probe, ["pooled", "grid"],
                                  cache, threads)
         encoder.net.train(was_training)  # exporting put it in eval mode: the caller's again

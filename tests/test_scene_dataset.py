@@ -244,3 +244,23 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
             diffs.append(int((np.abs(a - b).max(axis=2) > 60).sum()))
         assert max(diffs) > 0, (r["Path"], diffs)
     assert sum(info["answers"].values()) == len(cf)
+
+
+def test_training_majority_slack_keeps_more_of_a_family_with_a_rare_answer():
+    """A family whose rarest answer has 100 of 3,100 questions: with its majority within 5
+    points of even (0.30 of 4 answers) it keeps under 1,000, the rare answer capping the
+    rest; with a training slack of 0.15 (0.40) it keeps the 3,000 asked for."""
+    import numpy as np
+
+    from whydrive.dataset.scene_build import TEST_MAJORITY_SLACK, _budget, balanced_take
+
+    answers = ["amber"] * 100 + ["red"] * 1000 + ["green"] * 1000 + ["none"] * 1000
+    tight = _budget(answers, 3000)
+    loose = _budget(answers, 3000, 0.15)
+    assert TEST_MAJORITY_SLACK == 0.05
+    assert 900 < tight < 1000 and loose == 3000
+    for b, slack in ((tight, 0.05), (loose, 0.15)):
+        kept = [answers[i] for i in balanced_take(answers, b, np.random.default_rng(0))]
+        shares = {a: kept.count(a) / len(kept) for a in set(kept)}
+        assert max(shares.values()) <= 0.25 + slack + 1e-9
+        assert kept.count("amber") == 100  # every rare answer is kept either way

@@ -134,7 +134,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                   counterfactual_rounds: int = typer.Option(
                       4, "--counterfactual-rounds", help="scene protocol: rounds in which "
                       "causes short of their even share of counterfactual frames draw "
-                      "again (1: one draw)")) -> None:
+                      "again (1: one draw)"),
+                  train_majority_slack: float = typer.Option(
+                      None, "--train-majority-slack", help="scene protocol: how far above "
+                      "even a training family's most common answer may rise (default 0.05; "
+                      "test splits keep 0.05)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
     from whydrive.dataset.protocols import PROTOCOLS
@@ -157,6 +161,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
               f"--protocol scene")
     if not 1 <= counterfactual_rounds <= 20:
         _fail(f"--counterfactual-rounds is {counterfactual_rounds}, expected 1 to 20")
+    if train_majority_slack is not None:
+        if protocol != "scene":
+            _fail(f"--train-majority-slack is for --protocol scene (it balances the scene "
+                  f"families); the {protocol} protocol has its own split")
+        _within("--train-majority-slack", train_majority_slack, 0.0, 0.5)
     if prev_offset is not None and not 0 < prev_offset <= 10:
         _fail(f"--prev-offset is {prev_offset}, expected more than 0 and at most 10 seconds")
     for d in drives:
@@ -165,7 +174,8 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
     if any(out.resolve() == d.resolve() for d in drives):
         _fail(f"--out {out} is one of the --drives; expected a directory of its own")
     kw = {k: v for k, v in (("prev_offset_s", prev_offset),
-                            ("boundary_extra", boundary_extra)) if v is not None}
+                            ("boundary_extra", boundary_extra),
+                            ("train_majority_slack", train_majority_slack)) if v is not None}
     if counterfactual:
         kw["counterfactual"] = counterfactual
         kw["counterfactual_rounds"] = counterfactual_rounds

@@ -79,6 +79,11 @@ class BuildConfig:
     """Counterfactual frames are drawn in up to this many rounds, each cause short of its
     even share (most red lights drop out: the light's head above the frame) drawing again
     from its unused candidates (`dataset.scene_counterfactual.draw`); 1 draws once."""
+    train_majority_slack: float = 0.05
+    """Scene protocol only: how far above 1/k (k answers) a training family's majority share
+    may rise. Each family is balanced by taking at most as many questions as keep its
+    majority within this of even, so a rare answer (amber lights) caps the whole family;
+    a larger slack keeps more of the common answers for training. Test splits keep 0.05."""
     prev_offset_s: float = BUILD_PREV_OFFSET_S
     """The previous frame kept beside each sample is this much earlier, whatever the drive's
     frame rate. The strong model reads the car's motion from the two frames; a model trained

@@ -72,9 +72,14 @@ QUESTIONS_PER_FRAME = 9.0
 """`size` frames give about this many questions each (the families' budgets)."""
 
 
-def _budget(answers: list[str], target: int) -> int:
+TEST_MAJORITY_SLACK = 0.05
+"""A test family's majority share stays within this of 1/k (`BuildConfig.train_majority_slack`
+is the training split's)."""
+
+
+def _budget(answers: list[str], target: int, slack: float = TEST_MAJORITY_SLACK) -> int:
     """The largest number of questions, at most `target`, whose balanced take leaves the
-    family's majority share within 5 points of 1/k (as far as the counts allow)."""
+    family's majority share within `slack` of 1/k (as far as the counts allow)."""
     k = len(set(answers))
     if k <= 1:
         return min(target, len(answers))
@@ -87,7 +92,7 @@ def _budget(answers: list[str], target: int) -> int:
         for n, c in enumerate(counts):
             share = left // (k - n)
             left -= min(share, c)
-        if share / b <= 1 / k + 0.05:
+        if share / b <= 1 / k + slack:
             return b
         b = max(floor, int(b * 0.9))
     return b
@@ -174,8 +179,9 @@ def build_scene_dataset(drives, out, cfg) -> dict:
                                                          / (1 - cfg.test_episode_fraction))
             subs = sorted({qa.sub for _, qa in cands})
             parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
-            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs))
-                       for sub in subs}
+            slack = cfg.train_majority_slack if split == "train" else TEST_MAJORITY_SLACK
+            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs),
+                                    slack) for sub in subs}
             answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
             if len(subs) > 1 and not set.intersection(*answer_sets):
                 # Kinds with answers of their own (none since protocol version 2, whose

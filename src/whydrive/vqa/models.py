@@ -55,7 +55,9 @@ class ModelConfig:
     the cells it looks at, so one car and three cars read alike; each cell instead gets a
     question-conditioned sigmoid score and the scores are summed over the grid, an
     unnormalised count the head can read (the sigmoid-attention counting baseline of Zhang,
-    Hare and Prugel-Bennett, ICLR 2018)."""
+    Hare and Prugel-Bennett, ICLR 2018). Off by default: on the scene dataset it scored
+    count 0.412 against 0.453 without (README, the scene explainer's misses); the layout
+    pathway already sums over the grid."""
 
     @property
     def reads_prev_frame(self) -> bool:

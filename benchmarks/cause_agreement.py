@@ -53,9 +53,10 @@ def main() -> None:
     args = ap.parse_args()
     drives = args.drives
     if not drives:
-        cmd = ["whydrive", "drive", "--town", "town02", "--traffic", "busy", "--driver",
-               args.driver, "--routes", str(args.routes), "--seed", str(args.seed), "--fps",
-               "10", "--no-video", "--out", str(args.out)]
+        # This interpreter's whydrive, whether or not its venv is on PATH.
+        cmd = [sys.executable, "-m", "whydrive.cli", "drive", "--town", "town02", "--traffic",
+               "busy", "--driver", args.driver, "--routes", str(args.routes), "--seed",
+               str(args.seed), "--fps", "10", "--no-video", "--out", str(args.out)]
         if args.model:
             cmd += ["--model", args.model]
         subprocess.run(cmd, check=True, stdout=sys.stderr)

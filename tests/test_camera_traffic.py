@@ -227,3 +227,48 @@ def test_benchmark_reports_traffic_and_the_static_baseline() -> None:
     assert out["fps"] > 0 and out["static"]["fps"] > 0 and out["traffic"] == "busy"
     assert out["actors"] == TrafficConfig.preset("busy").n_actors
     assert len(out["runs"]) == len(out["static"]["runs"]) == 1
+
+
+def test_a_light_head_is_boxed_where_its_lamps_are_and_hidden_when_something_stands_in_front(
+        cam: Camera, town01: Town) -> None:
+    """`Capture.lights`: the head's box holds its lit lamp's pixels, with its three lamps
+    seen; right under it (its stop line 2 m on) the head is above the frame; a pedestrian
+    just in front of the camera on the line to the lamps hides them."""
+    with Traffic.create(town01, TrafficConfig(lights=True), seed=0) as tr:
+        k, light = next((k, lt) for k, lt in enumerate(tr.lights()) if lt.prop >= 0)
+        for _ in range(3000):
+            if tr.lights()[k].state == "r":
+                break
+            tr.step()
+        lights = tr.lights()
+    p = town01.props[light.prop]
+    red = light_lamps(p.x, p.y, p.yaw, p.height)[0][0]
+    h = light.heading
+    back = np.array([math.cos(h), math.sin(h)])
+
+    def pose_at(m: float) -> tuple[float, float, float]:
+        return (light.stop_line[0] - m * back[0], light.stop_line[1] - m * back[1], h)
+
+    pose = pose_at(15.0)
+    plain = cam.render(*pose).astype(int)  # without traffic: the town's dim lamps
+    shot = cam.capture(*pose, lights=lights)
+    assert len(shot.lights) == len(lights)
+    assert shot.lights.lamps_seen[k] == 3
+    assert shot.lights.distance_m[k] == pytest.approx(np.linalg.norm(
+        red[:2] - np.array(pose[:2])), abs=1.0)
+    x0, y0, x1, y1 = shot.lights.box[k]
+    u, v = project(cam, pose, red)
+    assert x0 < u < x1 and y0 < v < y1 and (v - y0) < (y1 - y0) / 3  # red is on top
+    lit = np.abs(shot.image.astype(int) - plain).sum(2) > 60
+    rows, cols = np.nonzero(lit[int(y0) - 8:int(y1) + 8, int(x0) - 8:int(x1) + 8])
+    assert len(rows) >= 4
+    assert (rows + int(y0) - 8 >= y0 - 1).all() and (rows + int(y0) - 8 <= y1 + 1).all()
+    assert (cols + int(x0) - 8 >= x0 - 1).all() and (cols + int(x0) - 8 <= x1 + 1).all()
+    under = cam.capture(*pose_at(2.0), lights=lights).lights
+    assert np.isnan(under.box[k, 0]) and under.lamps_seen[k] == 0
+    # A pedestrian 0.9 m ahead, on the line from the eye to the amber lamp (its head).
+    to_lamp = light_lamps(p.x, p.y, p.yaw, p.height)[0][1][:2] - np.array(pose[:2])
+    at = np.array(pose[:2]) + 0.9 * to_lamp / np.linalg.norm(to_lamp)
+    hidden = cam.capture(*pose, actors(pedestrian(*at, h + math.pi / 2)), lights).lights
+    assert hidden.lamps_seen[k] < 3
+    assert hidden.box[k] == pytest.approx(shot.lights.box[k])  # hidden, not moved

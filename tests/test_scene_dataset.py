@@ -46,6 +46,12 @@ def _frame(drives, path):
     return row, actors[actors.frame == int(fr)]
 
 
+def _light_seen(row) -> bool:
+    """The ego's light is in range and its head seen whole, tall enough to read."""
+    return (row.light_state in ("r", "y", "G") and 0 <= row.stop_line_m <= LIGHT_AHEAD_M[1]
+            and row.light_lamps_seen == 3 and row.light_y1 - row.light_y0 >= 8.0)
+
+
 def test_every_family_answers_what_the_log_says(scene):
     drives, ds, _ = scene
     rows = _rows(ds, "train") + _rows(ds, "test")
@@ -63,17 +69,26 @@ def test_every_family_answers_what_the_log_says(scene):
             assert row.cause_asked and a == CAUSE_ANSWER[row.cause] and r["Cause"] == row.cause
             if r["Actor_ID"]:
                 assert int(r["Actor_ID"]) == row.cause_actor_id
+            if row.cause == "red_light":  # pointed at where its head is seen
+                assert (r["Box"] != "") == _light_seen(row)
         elif fam == "premise":
             # Answered with the true cause, whichever cause the question names.
             named = next(c for c, name in CAUSE_NAMED.items() if q.endswith(f" {name}?"))
             assert a == CAUSE_ANSWER[row.cause] and r["Cause"] == row.cause
             assert r["PremiseTrue"] == str(int(named == row.cause))
         elif fam == "status":
-            if LIGHT_AHEAD_M[0] <= row.stop_line_m <= LIGHT_AHEAD_M[1]:
+            if row.light_state in ("r", "y", "G") and 0 <= row.stop_line_m <= \
+                    LIGHT_AHEAD_M[1]:
+                # Asked only where the head is seen whole, and pointed at.
+                assert _light_seen(row)
                 colour = {"r": "red", "y": "yellow", "G": "green"}[row.light_state]
                 assert a == f"The light is {colour}."
+                box = [float(v) for v in r["Box"].split(",")]
+                assert box == pytest.approx([row.light_x0, row.light_y0, row.light_x1,
+                                             row.light_y1], abs=0.06)
             else:
-                assert a == "There is no traffic light ahead."
+                assert a == "There is no traffic light ahead." and r["Box"] == ""
+                assert row.light_x0 != row.light_x0  # no head of it in the frame
         elif fam == "count":
             kinds = ("pedestrian",) if "pedestrian" in q or "people" in q else (
                 "car", "parked_car")
@@ -90,20 +105,30 @@ def test_every_family_answers_what_the_log_says(scene):
                 near = ahead.sort_values("distance_m").iloc[0]
                 assert box == pytest.approx([near.x0, near.y0, near.x1, near.y1], abs=0.06)
         elif fam == "distance" and "stop line" in q:
-            assert a == (distance_answer(row.stop_line_m)
-                         if LIGHT_AHEAD_M[0] <= row.stop_line_m <= LIGHT_AHEAD_M[1]
+            assert a == (distance_answer(row.stop_line_m) if _light_seen(row)
                          else NONE_AHEAD)
+        elif fam == "exist" and "light" in q:
+            assert a == ("Yes." if _light_seen(row) else "No.")
+            assert _light_seen(row) or row.light_x0 != row.light_x0
         elif fam == "distance":
             ahead = vis[(vis.kind == "car") & (vis.y_m.abs() <= 1.75) & (vis.x_m > 0)]
             assert a == (distance_answer(ahead.distance_m.min()) if len(ahead) else NONE_AHEAD)
         elif fam == "counterfactual":
             assert row.longitudinal_action in ("stopped", "stopping")
             if "light" in q or "signal" in q:
+                assert _light_seen(row)
                 goes = row.effect_red_light > 0.3 or row.cause == "red_light"
                 assert a == ("No." if goes else "Yes.")
         elif fam == "unanswerable":
             assert a == REFUSAL
     assert seen == set(FAMILIES)
+    # The drives hold frames whose light is in range but not seen (above the frame at its
+    # stop line, round a bend): the rule above is not vacuous.
+    frames = DriveLog(drives[0]).frames()
+    in_range = frames.light_state.isin(["r", "y", "G"]) & frames.stop_line_m.between(0, 50)
+    unseen = in_range & ~(frames.light_lamps_seen.eq(3)
+                          & (frames.light_y1 - frames.light_y0).ge(8.0))
+    assert unseen.sum() > 0 and (in_range & ~unseen).sum() > 0
 
 
 def test_balance_and_files(scene):
@@ -145,7 +170,8 @@ def _graph(lon: str, cause: str, light: dict | None = None, stop_line_m: float =
     return {"objects": list(objects), "light": light, "maneuver": "go_straight",
             "longitudinal": lon, "cause": cause, "cause_asked": True,
             "cause_actor_id": -1, "stop_line_m": stop_line_m,
-            "effects": dict.fromkeys(CAUSE_NAMED, 0.0)}
+            "light_asked": light is not None or not 0 <= stop_line_m < 5.0,
+            "exist_light_asked": True, "effects": dict.fromkeys(CAUSE_NAMED, 0.0)}
 
 
 def test_the_words_of_a_question_do_not_give_its_answer_away():

@@ -64,6 +64,9 @@ LANE_HALF_M = 1.75
 LIGHT_AHEAD_M = (5.0, 50.0)
 """The ego's light is asked about while its stop line is this far ahead: nearer, its pole
 may be out of the camera's view; farther, its lamp is a few pixels."""
+LIGHT_HEAD_PX_MIN = 8.0
+"""A light's colour is asked about where its head is at least this many pixels tall (its
+lamps then cover about two pixels each; at 640x480 and 90 degrees, about 45 m away)."""
 REFUSAL = "I can't tell that from what the car sees."
 SCENE_VERSION = 2
 """The scene protocol's version, recorded in every dataset's info (module docstring)."""
@@ -188,6 +191,20 @@ def where(y_m: float, kind: str = "car") -> str:
     return "left_of_road" if y_m > 0 else "right_of_road"
 
 
+def light_view(row) -> dict | None:
+    """What a frame shows of the ego's light, from its drive row (drive log version 3,
+    `record.light_row`): `seen` when its three lamps are in view, nothing in front of them,
+    and its head at least `LIGHT_HEAD_PX_MIN` tall; `in_frame` when any of its head is in
+    the frame; `box` the head's box where seen. None for a row without light boxes."""
+    seen_n = getattr(row, "light_lamps_seen", None)
+    if seen_n is None or seen_n != seen_n:  # absent, or NaN in a table joined with older rows
+        return None
+    box = tuple(float(getattr(row, f"light_{c}")) for c in ("x0", "y0", "x1", "y1"))
+    in_frame = box[0] == box[0]
+    seen = in_frame and int(seen_n) == 3 and box[3] - box[1] >= LIGHT_HEAD_PX_MIN
+    return {"seen": seen, "in_frame": in_frame, "box": box if seen else None}
+
+
 def scene_graph(row, actors: pd.DataFrame) -> dict:
     """The scene graph of one frame: its row (a drive table row) and its actors in view."""
     seen = actors[(actors.visible >= VISIBLE_MIN) & (actors.visible_px >= VISIBLE_PX_MIN)]
@@ -198,21 +215,35 @@ def scene_graph(row, actors: pd.DataFrame) -> dict:
                      "distance": dist_bin(a.distance_m), "moving": a.speed_mps > 0.3,
                      "box": (float(a.x0), float(a.y0), float(a.x1), float(a.y1)),
                      "x_m": float(a.x_m)})
+    view = light_view(row)
+    near = LIGHT_AHEAD_M[0] if view is None else 0.0
+    in_range = row.light_state in ("G", "y", "r") and near <= row.stop_line_m <= \
+        LIGHT_AHEAD_M[1]
     light = None
-    if row.light_state in ("G", "y", "r") and LIGHT_AHEAD_M[0] <= row.stop_line_m <= \
-            LIGHT_AHEAD_M[1]:
+    if in_range and (view is None or view["seen"]):
         light = {"state": {"G": "green", "y": "yellow", "r": "red"}[row.light_state],
-                 "id": int(row.light_id), "stop_line_m": float(row.stop_line_m)}
-        # The ego's light as an object of the graph (its head is not in the ID pass: no box).
+                 "id": int(row.light_id), "stop_line_m": float(row.stop_line_m),
+                 "box": None if view is None else view["box"]}
         objs.append({"id": -1, "light_id": light["id"], "kind": "traffic_light",
                      "colour": -1, "state": light["state"], "where": "right_of_road",
                      "distance_m": light["stop_line_m"],
                      "distance": dist_bin(light["stop_line_m"]), "moving": False,
-                     "box": None, "x_m": light["stop_line_m"]})
+                     "box": light["box"], "x_m": light["stop_line_m"]})
+    if view is None:
+        # A drive without light boxes (drive log version 2): the light is taken to be in
+        # view 5-50 m before its stop line, and "no light" is said away from stop lines.
+        light_asked = light is not None or not (0 <= row.stop_line_m < LIGHT_AHEAD_M[0])
+        exist_asked = True
+    else:
+        # Only what the frame shows: the light's colour, distance and existence are asked
+        # where its head is seen whole, and "no light" only where no head of it is in view.
+        light_asked = light is not None or (not in_range and not view["in_frame"])
+        exist_asked = light_asked
     return {"objects": objs, "light": light, "maneuver": row.maneuver,
             "longitudinal": row.longitudinal_action, "cause": row.cause,
             "cause_asked": bool(row.cause_asked), "cause_actor_id": int(row.cause_actor_id),
-            "stop_line_m": float(row.stop_line_m),
+            "stop_line_m": float(row.stop_line_m), "light_asked": light_asked,
+            "exist_light_asked": exist_asked,
             "effects": {c: float(getattr(row, f"effect_{c}")) for c in CAUSE_NAMED}}
 
 
@@ -221,6 +252,7 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
     out: dict[str, list[SceneQA]] = {f: [] for f in FAMILIES}
     objs = g["objects"]
     box_of = {o["id"]: o["box"] for o in objs if o["id"] >= 0}
+    light_box = g["light"].get("box") if g["light"] else None
     lon, man = g["longitudinal"], g["maneuver"]
     out["action"].append(SceneQA(_pick("action", key, paraphrase),
                                  f"The car is {LONGITUDINAL_PHRASE[lon]} "
@@ -228,15 +260,17 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
     if g["cause_asked"] and lon in WHY_VERB:
         c = g["cause"]
         aid = g["cause_actor_id"] if c in ("lead_car", "pedestrian", "parked_car") else -1
+        # The light a red-light answer is about is pointed at where its head is seen.
+        cause_box = light_box if c == "red_light" else box_of.get(aid)
         out["cause"].append(SceneQA(_pick("cause", key, paraphrase).format(v=WHY_VERB[lon]),
-                                    CAUSE_ANSWER[c], "cause", c, aid, box_of.get(aid),
+                                    CAUSE_ANSWER[c], "cause", c, aid, cause_box,
                                     sub="cause"))
         # A cause named, drawn regardless of the true one (so the name tells nothing), and
         # answered with the true cause: a correction where the premise is wrong.
         w = list(CAUSE_NAMED)[key % len(CAUSE_NAMED)]
         out["premise"].append(SceneQA(
             _pick("premise", key, paraphrase).format(v=WHY_VERB[lon], c=CAUSE_NAMED[w]),
-            CAUSE_ANSWER[c], "premise", c, aid, box_of.get(aid), premise_true=w == c,
+            CAUSE_ANSWER[c], "premise", c, aid, cause_box, premise_true=w == c,
             sub=f"premise:{w}"))
     on_road = [o for o in objs if o["kind"] == "pedestrian" and o["where"] == "crossing"]
     ahead = sorted((o for o in objs if o["kind"] == "car" and o["where"] == "ego_lane"
@@ -249,24 +283,27 @@ def questions(g: dict, key: int, paraphrase: bool = False) -> dict[str, list[Sce
                                 "Yes." if ahead else "No.", "exist", "",
                                 ahead[0]["id"] if ahead else -1,
                                 ahead[0]["box"] if ahead else None))
-    out["exist"].append(SceneQA(_pick("exist_light", key, paraphrase),
-                                "Yes." if g["light"] else "No.", "exist"))
+    if g["exist_light_asked"]:
+        out["exist"].append(SceneQA(_pick("exist_light", key, paraphrase),
+                                    "Yes." if g["light"] else "No.", "exist", "", -1,
+                                    light_box))
     n_cars = sum(o["kind"] in ("car", "parked_car") for o in objs)
     n_peds = sum(o["kind"] == "pedestrian" for o in objs)
     out["count"].append(SceneQA(_pick("count_car", key, paraphrase),
                                 COUNT_ANSWERS[min(n_cars, 3)] + ".", "count"))
     out["count"].append(SceneQA(_pick("count_ped", key, paraphrase),
                                 COUNT_ANSWERS[min(n_peds, 3)] + ".", "count"))
-    if g["light"] is not None or not (0 <= g["stop_line_m"] < LIGHT_AHEAD_M[0]):
+    if g["light_asked"]:
         state = g["light"]["state"] if g["light"] else "no light"
         out["status"].append(SceneQA(_pick("status", key, paraphrase),
                                      "There is no traffic light ahead." if state == "no light"
-                                     else f"The light is {state}.", "status"))
+                                     else f"The light is {state}.", "status", "", -1,
+                                     light_box))
     out["distance"].append(SceneQA(
         _pick("dist_car", key, paraphrase),
         distance_answer(ahead[0]["distance_m"]) if ahead else NONE_AHEAD, "distance", "",
         ahead[0]["id"] if ahead else -1, ahead[0]["box"] if ahead else None))
-    if g["light"] is not None or not (0 <= g["stop_line_m"] < LIGHT_AHEAD_M[0]):
+    if g["light_asked"]:
         out["distance"].append(SceneQA(
             _pick("dist_line", key, paraphrase),
             distance_answer(g["stop_line_m"]) if g["light"] else NONE_AHEAD, "distance"))

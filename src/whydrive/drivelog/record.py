@@ -273,6 +273,7 @@ class EpisodeRecorder:
                 else:
                     cap = camera.capture(*pose, *scene)
                     row.update(traffic_row(info))
+                    row.update(light_row(cap.lights, int(info["light_id"]), rendered, size))
                     boxes = cap.actors if rendered == size else resized_boxes(
                         cap.actors, rendered, size)
                     writer.add_frame(finish_frame(cap.image, look, size, previous), row,
@@ -354,6 +355,24 @@ def traffic_row(info: dict) -> dict:
             "red_light_violations": int(info["red_light_violations"]),
             "speed_limit_mps": float(info["speed_limit_mps"]),
             "lateral_accel_mps2": float(info["lateral_accel_mps2"])}
+
+
+def light_row(lights, light_id: int, rendered: tuple[int, int], size: tuple[int, int]
+              ) -> dict:
+    """The ego's light's head in the frame (`LightBoxes`, in the pixels of the frame as
+    stored): its box, NaN where none is in view (or no light is next), and how many of its
+    lamps are seen (0-3). Whether a question about its colour can be answered from the
+    frame hangs on these (`whydrive.dataset.scene`)."""
+    from whydrive.sensors.degrade import scale_boxes
+
+    box, seen = np.full(4, np.nan), 0
+    if 0 <= light_id < len(lights):
+        box, seen = np.asarray(lights.box[light_id], dtype=np.float64), int(
+            lights.lamps_seen[light_id])
+        if rendered != size and not np.isnan(box[0]):
+            box = scale_boxes(box[None], rendered, size)[0]
+    return {"light_x0": float(box[0]), "light_y0": float(box[1]), "light_x1": float(box[2]),
+            "light_y1": float(box[3]), "light_lamps_seen": seen}
 
 
 def resized_boxes(boxes, rendered: tuple[int, int], size: tuple[int, int]):

@@ -339,7 +339,7 @@ class ActorDrawer:
             self._looks = ActorLooks.of(actors)
         return self._looks
 
-    def _light_layout(self, lights: Sequence[Light]) -> _LightLayout:
+    def light_layout(self, lights: Sequence[Light]) -> _LightLayout:
         """Where each light's lamps are (they never move: only states change)."""
         key = tuple((lt.prop, lt.position) for lt in lights)
         if self._layout is None or self._layout.key != key:
@@ -415,7 +415,7 @@ class ActorDrawer:
     def _light_instances(self, lights: Sequence[Light], planes: np.ndarray, eye: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Instances of the poles the town lacks and of every lamp in range and view."""
-        lay = self._light_layout(lights)
+        lay = self.light_layout(lights)
         mid = lay.centres[:, 1]
         d = np.hypot(mid[:, 0] - eye[0], mid[:, 1] - eye[1])
         keep = (d < LIGHT_DRAW_M) & spheres_in_frustum(planes, mid, np.where(lay.bare, 4.6,

@@ -19,7 +19,8 @@ Traffic: the camera draws what it is handed each frame (`render(x, y, yaw, actor
 crossings)`, the env's `Traffic.actors()`, `Traffic.lights()` and `Traffic.crossings`) and
 never steps it. Actors go first, before the town they hide (`whydrive.sensors.actors`);
 `capture` adds the ID pass (`whydrive.sensors.id_pass`): each actor's box in the frame and
-the fraction of it in view. Without traffic a frame is drawn exactly as before traffic
+the fraction of it in view, and each light head's box and lamps seen
+(`whydrive.sensors.light_boxes`). Without traffic a frame is drawn exactly as before traffic
 existed, bit for bit.
 """
 
@@ -30,7 +31,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import moderngl
@@ -40,6 +41,7 @@ from whydrive.sensors import actors as actor_draw
 from whydrive.sensors.actor_shadows import ActorShadows
 from whydrive.sensors.appearance import Appearance
 from whydrive.sensors.id_pass import ActorBoxes, IdPass, empty_boxes
+from whydrive.sensors.light_boxes import LightBoxes, light_boxes, no_lights
 from whydrive.sensors.scene import SceneMesh, build_scene
 from whydrive.sensors.sky import HAZE_GLSL, HAZE_UNIFORMS, VERTEX_COLOUR_FRAGMENT, build_sky
 from whydrive.world.route import Route
@@ -97,6 +99,8 @@ class Capture:
 
     image: np.ndarray
     actors: ActorBoxes
+    lights: LightBoxes = field(default_factory=no_lights)
+    """Every light's head in the frame (rows as in the `lights` drawn; none without)."""
 
 
 def _resolve_appearance(appearance: Appearance | str | None) -> Appearance:
@@ -298,7 +302,13 @@ class Camera:
         with self._ctx:
             image, boxes = self._render(self._ctx, float(x), float(y), float(yaw), actors,
                                         lights, crossings, True)
-        return Capture(image, boxes)
+            heads = no_lights(len(lights or ()))
+            if lights:  # the frame's depth is still in the framebuffer
+                mvp, eye, _ = self._matrices(float(x), float(y), float(yaw))
+                lay = self._actor_gl(self._ctx).light_layout(lights)
+                heads = light_boxes(self._fbo, mvp, eye, lay.centres, lay.yaw,
+                                    (self.width, self.height), NEAR_M, FAR_M)
+        return Capture(image, boxes, heads)
 
     def _actor_gl(self, ctx: moderngl.Context) -> actor_draw.ActorDrawer:
         """The actors' program and buffers, made when a camera first draws traffic."""

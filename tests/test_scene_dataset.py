@@ -290,3 +290,24 @@ def test_training_majority_slack_keeps_more_of_a_family_with_a_rare_answer():
         shares = {a: kept.count(a) / len(kept) for a in set(kept)}
         assert max(shares.values()) <= 0.25 + slack + 1e-9
         assert kept.count("amber") == 100  # every rare answer is kept either way
+
+
+def test_the_dashboard_suggests_the_colour_question_where_the_head_is_seen():
+    """`serve.questions.light_ahead`: with the frame's light box, only where the dataset
+    would ask the colour (head seen whole, 8 px tall); without one, 5-50 m as before."""
+    from whydrive.serve.questions import LIGHT_QUESTION, suggestions
+
+    def info(**kw):
+        return {"light_state": "r", "stop_line_m": 20.0, "longitudinal_action": "stopping",
+                **kw}
+
+    seen = dict(light_x0=400.0, light_y0=120.0, light_x1=410.0, light_y1=150.0,
+                light_lamps_seen=3)
+    assert LIGHT_QUESTION in suggestions(True, info(**seen))
+    assert LIGHT_QUESTION not in suggestions(True, info(**{**seen, "light_lamps_seen": 2}))
+    assert LIGHT_QUESTION not in suggestions(True, info(**{**seen, "light_y1": 125.0}))
+    out = dict.fromkeys(("light_x0", "light_y0", "light_x1", "light_y1"), float("nan"))
+    assert LIGHT_QUESTION not in suggestions(True, info(**out, light_lamps_seen=0))
+    assert LIGHT_QUESTION in suggestions(True, info(**seen, stop_line_m=3.0))
+    assert LIGHT_QUESTION in suggestions(True, info())  # no light box: the old rule
+    assert LIGHT_QUESTION not in suggestions(True, info(stop_line_m=3.0))

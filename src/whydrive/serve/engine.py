@@ -422,12 +422,15 @@ class LiveDrive(threading.Thread):
         intervention on the driver, as a recorded drive logs it) and the actors in view
         with their boxes (what a scene answer's box is matched against)."""
         from whydrive.dataset.scene import VISIBLE_MIN, VISIBLE_PX_MIN
-        from whydrive.drivelog.record import frame_causes
+        from whydrive.drivelog.record import frame_causes, light_row
 
         tr = env.traffic
         cap = cam.capture(info["x"], info["y"], info["yaw"], tr.actors(), tr.lights(),
                           tr.crossings)
         info.update(frame_causes(probe, obs, info, longitudinal, env.config))
+        # The ego's light's head as the frame shows it (whether its colour can be asked).
+        size = (cam.width, cam.height)
+        info.update(light_row(cap.lights, int(info["light_id"]), size, size))
         a, b = info["actors"], cap.actors
         seen = np.flatnonzero(b.in_view & np.asarray(a["active"]) & (b.visible >= VISIBLE_MIN)
                               & (b.visible_px >= VISIBLE_PX_MIN))

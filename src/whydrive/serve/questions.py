@@ -9,9 +9,17 @@ colour, stopping suggests why, a pedestrian or a car in view suggests asking abo
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
-from whydrive.dataset.scene import LIGHT_AHEAD_M, WHY_VERB, T, cause_question, template_of
+from whydrive.dataset.scene import (
+    LIGHT_AHEAD_M,
+    WHY_VERB,
+    T,
+    cause_question,
+    light_view,
+    template_of,
+)
 from whydrive.vqa.grounding import Evidence, iou
 from whydrive.vqa.scene_eval import cause_of_answer
 
@@ -46,8 +54,13 @@ def auto_question(scene: bool, info: dict[str, Any]) -> str:
 
 
 def light_ahead(info: dict[str, Any]) -> bool:
+    """The ego's light is ahead and, where the frame's light box is known, its head seen
+    whole: the colour question is suggested where the dataset would ask it."""
+    view = light_view(SimpleNamespace(**info)) if "light_lamps_seen" in info else None
+    near = LIGHT_AHEAD_M[0] if view is None else 0.0
     return info.get("light_state") in ("G", "y", "r") and \
-        LIGHT_AHEAD_M[0] <= float(info.get("stop_line_m", -1.0)) <= LIGHT_AHEAD_M[1]
+        near <= float(info.get("stop_line_m", -1.0)) <= LIGHT_AHEAD_M[1] and \
+        (view is None or view["seen"])
 
 
 def suggestions(scene: bool, info: dict[str, Any] | None) -> list[str]:

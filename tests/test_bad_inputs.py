@@ -294,6 +294,8 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
      ("agent.json", "not valid JSON")),
     ("drive-routes-negative", ["drive", "--routes", "-3", "--out", f"{G}/d"], "--routes"),
     ("drive-traffic", ["drive", "--traffic", "jam", "--out", f"{G}/d"], "--traffic"),
+    ("drive-far-signals-no-traffic", ["drive", "--far-signals", "--out", f"{G}/d"],
+     "--far-signals with --traffic none"),
     ("bench-sim-traffic", ["bench", "sim", "--traffic", "jam"], "--traffic"),
     ("bench-render-traffic", ["bench", "render", "--traffic", "jam"], "--traffic"),
     ("drive-fps-7", ["drive", "--fps", "7", "--out", f"{G}/d"], "--fps"),

@@ -5,6 +5,7 @@ actors placed by hand are plain `Actors` rows, which is all the camera is ever g
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 import hashlib
 import math
 
@@ -272,3 +273,51 @@ def test_a_light_head_is_boxed_where_its_lamps_are_and_hidden_when_something_sta
     hidden = cam.capture(*pose, actors(pedestrian(*at, h + math.pi / 2)), lights).lights
     assert hidden.lamps_seen[k] < 3
     assert hidden.box[k] == pytest.approx(shot.lights.box[k])  # hidden, not moved
+
+
+@pytest.mark.parametrize("name", ["town01", "town02"])
+def test_far_signal_heads_stand_off_the_road_across_the_junction(name: str) -> None:
+    """`TrafficConfig.far_signals`: every light gets a second pole across its junction, on
+    its approach's right, clear of every lane as the town's props are; without it none."""
+    town = Town.named(name)
+    pts, _ = town.lane_samples(0.5)
+    with Traffic.create(town, TrafficConfig(lights=True, far_signals=True), seed=0) as tr:
+        lights = tr.lights()
+    assert lights and all(lt.far_position is not None for lt in lights)
+    for lt in lights:
+        far = np.array(lt.far_position)
+        assert np.hypot(*(pts - far).T).min() > town.lane_width / 2 + 0.2, lt
+        h = np.array([math.cos(lt.heading), math.sin(lt.heading)])
+        right = np.array([math.sin(lt.heading), -math.cos(lt.heading)])
+        centre = np.array(town.junction_by_id[lt.junction].center)
+        beyond = (far - np.array(lt.stop_line)) @ h
+        assert beyond > (centre - np.array(lt.stop_line)) @ h  # past the junction's centre
+        assert (far - np.array(lt.stop_line)) @ right > town.lane_width / 2  # on the right
+    with Traffic.create(town, TrafficConfig(lights=True), seed=0) as tr:
+        assert all(lt.far_position is None for lt in tr.lights())
+
+
+def test_at_the_stop_line_the_far_head_shows_the_light(cam: Camera, town01: Town) -> None:
+    """A metre before the stop line the near head is above the frame; the far head shows
+    the light's colour there, and `Capture.lights` says so (its best head)."""
+    far_cfg = TrafficConfig(lights=True, far_signals=True)
+    with Traffic.create(town01, far_cfg, seed=0) as tr:
+        k = next(k for k, lt in enumerate(tr.lights()) if lt.prop >= 0)
+        for _ in range(3000):
+            if tr.lights()[k].state == "r":
+                break
+            tr.step()
+        lights = tr.lights()
+    light = lights[k]
+    h = light.heading
+    pose = (light.stop_line[0] - math.cos(h), light.stop_line[1] - math.sin(h), h)
+    bare = tuple(dataclasses.replace(lt, far_position=None) for lt in lights)
+    assert cam.capture(*pose, lights=bare).lights.lamps_seen[k] == 0
+    shot = cam.capture(*pose, lights=lights)
+    assert shot.lights.lamps_seen[k] == 3
+    red = light_lamps(*light.far_position, h, 4.5)[0][0]
+    hue, sat, val = lamp_colour(shot.image, cam, pose, red)
+    assert (hue < 0.04 or hue > 0.96) and sat > 0.7 and val > 0.6
+    x0, y0, x1, y1 = shot.lights.box[k]
+    u, v = project(cam, pose, red)
+    assert x0 < u < x1 and y0 < v < y1

@@ -51,7 +51,11 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
           traffic: str = typer.Option("none", "--traffic",
                                       help="none, light or busy: SUMO's cars, parked cars, "
                                            "pedestrians and lights; frames then also record "
-                                           "the actors in view and the causes")) -> None:
+                                           "the actors in view and the causes"),
+          far_signals: bool = typer.Option(False, "--far-signals",
+                                           help="in traffic: each light also has a head "
+                                                "across the junction, seen from the stop "
+                                                "line")) -> None:
     """Record drives: the camera's frames (an H.264 video per episode, or JPEG files), every
     step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
     intervention on the driver's own policy). Rerunning the same command resumes an
@@ -80,6 +84,9 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
               f"number of 30 Hz physics ticks per frame)")
     _choice("--appearance", appearance, ("random", "wide", *PRESETS))
     _choice("--traffic", traffic, ("none", "light", "busy"))
+    if far_signals and traffic == "none":
+        _fail("--far-signals with --traffic none; expected --traffic light or busy (the far "
+              "heads are the traffic lights')")
     if frames is None:
         frames = "video" if video else "jpeg"
     else:
@@ -102,7 +109,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
                       appearance=appearance, frames=frames, fps=fps, route_max_m=route_max_m,
-                      traffic=traffic)
+                      traffic=traffic, far_signals=far_signals)
     try:
         result = record_drives(cfg, out, workers=workers, ray=ray)
     except ValueError as e:

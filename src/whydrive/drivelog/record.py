@@ -71,6 +71,9 @@ class DriveConfig:
     """none, light or busy (`whydrive.world.traffic.PRESETS`): with traffic each frame's row
     adds the lights, hazards and rules, every frame gets its actors table, and the frames
     whose longitudinal action needs a reason get their causes (`whydrive.agent.causes`)."""
+    far_signals: bool = False
+    """In traffic: each light also has a head across the junction (`TrafficConfig.
+    far_signals`), which the camera sees from the stop line."""
 
     def episode_seed(self, k: int) -> int:
         return self.seed * 1_000_003 + k
@@ -98,8 +101,15 @@ def agent_path(model: str) -> Path:
 
 
 def _env_config(cfg: DriveConfig) -> EnvConfig:
+    traffic = cfg.traffic
+    if cfg.far_signals:
+        import dataclasses
+
+        from whydrive.world.traffic import TrafficConfig
+
+        traffic = dataclasses.replace(TrafficConfig.preset(cfg.traffic), far_signals=True)
     return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
-                     traffic=cfg.traffic)
+                     traffic=traffic)
 
 
 def _make_policy(cfg: DriveConfig):
@@ -151,6 +161,9 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
                          f"even width and height (or --frames jpeg)")
     if cfg.traffic not in ("none", "light", "busy"):
         raise ValueError(f"traffic is {cfg.traffic!r}, expected none, light or busy")
+    if cfg.far_signals and cfg.traffic == "none":
+        raise ValueError("far_signals is set with traffic none; expected traffic light or busy "
+                         "(the far heads are the traffic lights')")
     from whydrive.world.town import Town
 
     Town.named(cfg.town)

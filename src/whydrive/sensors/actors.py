@@ -254,32 +254,46 @@ def place(actors: Actors, looks: ActorLooks, town: Town, planes: np.ndarray,
 
 @dataclass(frozen=True, eq=False)
 class _LightLayout:
-    """Per light: its lamps' centres (3, 3), the yaw they face, its pole's position, and
-    whether the town mesh has no prop for it (then the camera draws its pole too)."""
+    """Per head (each light's own, then the far heads of lights that have one,
+    `Light.far_position`): its lamps' centres (3, 3), the yaw they face, its pole's
+    position, whether the town mesh has no prop for it (then the camera draws its pole and
+    housing too), and the light it shows (`light`, a row of the lights)."""
 
     key: tuple
     centres: np.ndarray
     yaw: np.ndarray
     position: np.ndarray
     bare: np.ndarray
+    light: np.ndarray
 
     @classmethod
     def of(cls, town: Town, lights: Sequence[Light], key: tuple) -> _LightLayout:
         props = town.props
-        centres, yaw, bare = [], [], []
-        for lt in lights:
+        centres, yaw, bare, position, light = [], [], [], [], []
+
+        def add(k: int, c: np.ndarray, facing: np.ndarray, at, is_bare: bool) -> None:
+            centres.append(c)
+            yaw.append(math.atan2(facing[1], facing[0]))
+            position.append(at)
+            bare.append(is_bare)
+            light.append(k)
+
+        for k, lt in enumerate(lights):
             p = props[lt.prop] if 0 <= lt.prop < len(props) else None
             if p is not None and p.kind == "traffic_light":
                 c, facing = light_lamps(p.x, p.y, p.yaw, p.height, LAMP_OUT_M)
+                add(k, c, facing, lt.position, False)
             else:
                 c, facing = light_lamps(lt.position[0], lt.position[1], lt.heading, 4.5,
                                         LAMP_OUT_M)
-            centres.append(c)
-            yaw.append(math.atan2(facing[1], facing[0]))
-            bare.append(p is None or p.kind != "traffic_light")
+                add(k, c, facing, lt.position, True)
+        for k, lt in enumerate(lights):
+            if lt.far_position is not None:
+                c, facing = light_lamps(*lt.far_position, lt.heading, 4.5, LAMP_OUT_M)
+                add(k, c, facing, lt.far_position, True)
         return cls(key, np.array(centres).reshape(-1, 3, 3), np.array(yaw),
-                   np.array([lt.position for lt in lights], dtype=np.float64).reshape(-1, 2),
-                   np.array(bare, dtype=bool))
+                   np.array(position, dtype=np.float64).reshape(-1, 2),
+                   np.array(bare, dtype=bool), np.array(light, dtype=np.int64))
 
 
 class ActorDrawer:
@@ -341,7 +355,7 @@ class ActorDrawer:
 
     def light_layout(self, lights: Sequence[Light]) -> _LightLayout:
         """Where each light's lamps are (they never move: only states change)."""
-        key = tuple((lt.prop, lt.position) for lt in lights)
+        key = tuple((lt.prop, lt.position, lt.far_position) for lt in lights)
         if self._layout is None or self._layout.key != key:
             self._layout = _LightLayout.of(self.town, lights, key)
         return self._layout
@@ -424,7 +438,7 @@ class ActorDrawer:
         empty = np.zeros((0, INSTANCE_FLOATS))
         if not len(k):
             return empty, empty
-        lit = np.array([_STATE_LAMP.get(lights[i].state, 0) for i in k])
+        lit = np.array([_STATE_LAMP.get(lights[i].state, 0) for i in lay.light[k]])
         lamps = np.zeros((len(k), 3, INSTANCE_FLOATS))
         lamps[..., 0:3] = lay.centres[k]
         lamps[..., 3] = lay.yaw[k, None]

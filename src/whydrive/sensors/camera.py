@@ -307,7 +307,8 @@ class Camera:
                 mvp, eye, _ = self._matrices(float(x), float(y), float(yaw))
                 lay = self._actor_gl(self._ctx).light_layout(lights)
                 heads = light_boxes(self._fbo, mvp, eye, lay.centres, lay.yaw,
-                                    (self.width, self.height), NEAR_M, FAR_M)
+                                    (self.width, self.height), NEAR_M, FAR_M, lay.light,
+                                    len(lights))
         return Capture(image, boxes, heads)
 
     def _actor_gl(self, ctx: moderngl.Context) -> actor_draw.ActorDrawer:

@@ -94,10 +94,29 @@ def head_boxes(clip: np.ndarray, centres: np.ndarray, yaw: np.ndarray, width: in
 
 def light_boxes(fbo: moderngl.Framebuffer, clip: np.ndarray, eye: np.ndarray,
                 centres: np.ndarray, yaw: np.ndarray, size: tuple[int, int], near: float,
-                far: float) -> LightBoxes:
+                far: float, light_of: np.ndarray | None = None,
+                n_lights: int | None = None) -> LightBoxes:
     """The `LightBoxes` of the frame just drawn into `fbo` with clip-from-world `clip` from
-    `eye`; `centres` (n, 3, 3) and `yaw` (n,) are the lights' lamps and facing, as the camera
-    draws them. Reads the depth buffer at the in-frame lamp centres of lights in range."""
+    `eye`; `centres` (h, 3, 3) and `yaw` (h,) are the heads' lamps and facing, as the camera
+    draws them. Reads the depth buffer at the in-frame lamp centres of heads in range. A
+    light with several heads (`light_of`: each head's light, of `n_lights`) is seen as the
+    best of them: most lamps seen, then the tallest box."""
+    heads = _head_boxes(fbo, clip, eye, centres, yaw, size, near, far)
+    if light_of is None:
+        return heads
+    out = no_lights(n_lights if n_lights is not None else int(light_of.max(initial=-1)) + 1)
+    tall = np.nan_to_num(heads.box[:, 3] - heads.box[:, 1], nan=-1.0)
+    # Worst first, so that each light is left with its best head (written last).
+    for i in np.lexsort((-tall, -heads.lamps_seen.astype(np.int64)))[::-1]:
+        k = light_of[i]
+        out.box[k], out.lamps_seen[k] = heads.box[i], heads.lamps_seen[i]
+        out.distance_m[k] = heads.distance_m[i]
+    return out
+
+
+def _head_boxes(fbo: moderngl.Framebuffer, clip: np.ndarray, eye: np.ndarray,
+                centres: np.ndarray, yaw: np.ndarray, size: tuple[int, int], near: float,
+                far: float) -> LightBoxes:
     width, height = size
     n = len(centres)
     out = no_lights(n)

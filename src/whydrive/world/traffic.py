@@ -122,6 +122,10 @@ class TrafficConfig:
     pedestrians: int = 0
     jaywalkers: int = 0
     lights: bool = False
+    far_signals: bool = False
+    """Each light also has a head across the junction, on the approach's right, facing the
+    cars at its stop line: there the near head is above the camera's view, the far one in
+    it (`far_signal_position`). Drawn by the camera only; nothing else changes."""
     # One approach at a time keeps a T-junction's cycle short enough (about 50 s) that a
     # car waits at most some 40 s.
     green_s: tuple[float, float] = (8.0, 15.0)
@@ -280,7 +284,9 @@ class Light:
     `lane`: the approach lane it controls (highway-env index); `position`: its pole (the
     traffic-light prop `prop`, or the right curb at the stop line where the approach has no
     prop, prop -1); `stop_line`: the centre of the stop line, where the lane enters the
-    junction; `heading`: the approach's direction of travel; `state`: 'G', 'y' or 'r'.
+    junction; `heading`: the approach's direction of travel; `state`: 'G', 'y' or 'r';
+    `far_position`: where a second head of the same light stands, across the junction on
+    the approach's right (`TrafficConfig.far_signals`), or None.
     """
 
     junction: str
@@ -290,6 +296,32 @@ class Light:
     stop_line: tuple[float, float]
     heading: float
     state: str
+    far_position: tuple[float, float] | None = None
+
+
+FAR_SIGNAL_BEYOND_M = 1.5
+"""Where the road goes on across the junction, a far head's pole stands this far beyond
+the junction's far edge."""
+
+
+def far_signal_position(centre: tuple[float, float], stop_line: tuple[float, float],
+                        heading: float, near: tuple[float, float], road_on: bool,
+                        lane_width: float) -> tuple[float, float]:
+    """Where the far head of an approach's light stands, as far to the right of the
+    approach's lane (`stop_line` is at its centre) as its near pole (`near`). Where the
+    road goes on across the junction (`road_on`: an approach comes the other way), beyond
+    the junction's far edge, which lies as far past the centre as the stop line lies
+    before it; where it ends there (the stem of a T), on the far sidewalk: as far past the
+    centre as the near pole is right of the road's centre line, which puts it as far
+    behind the far curb as the near one is behind its own."""
+    d = (math.cos(heading), math.sin(heading))
+    right = (math.sin(heading), -math.cos(heading))
+    to_centre = (centre[0] - stop_line[0]) * d[0] + (centre[1] - stop_line[1]) * d[1]
+    side = (near[0] - stop_line[0]) * right[0] + (near[1] - stop_line[1]) * right[1]
+    along = (2.0 * to_centre + FAR_SIGNAL_BEYOND_M if road_on
+             else to_centre + side + lane_width / 2)
+    return (float(stop_line[0] + along * d[0] + side * right[0]),
+            float(stop_line[1] + along * d[1] + side * right[1]))
 
 
 _LIBSUMO_OPEN: list[Traffic] = []
@@ -477,8 +509,16 @@ class Traffic:
                            a.stop_line[1] - math.cos(h) * self.town.lane_width / 2)
                 else:
                     pos = (p.x, p.y)
+                far = None
+                if cfg.far_signals:
+                    road_on = any(abs(math.remainder(b.heading - a.heading - math.pi,
+                                                     2 * math.pi)) < 0.3 for b in approaches)
+                    far = far_signal_position(self.town.junction_by_id[jid].center,
+                                              a.stop_line, a.heading, pos, road_on,
+                                              self.town.lane_width)
                 lights.append(Light(jid, a.lane, (float(pos[0]), float(pos[1])),
-                                    -1 if p is None else p.prop, a.stop_line, a.heading, "r"))
+                                    -1 if p is None else p.prop, a.stop_line, a.heading, "r",
+                                    far))
                 self._light_of_lane[a.lane] = len(lights) - 1
                 for c in a.connectors:
                     self._light_of_lane.setdefault(c, len(lights) - 1)

@@ -165,3 +165,32 @@ def test_augmented_frames_are_cached_per_variant_and_drawn_alike_for_frame_and_p
         out.astype(float).mean() / img.astype(float).mean(), rtol=0.1)
     with pytest.raises(ValueError, match="augment"):
         train_vqa(tiny_dataset, "", mcfg, TrainConfig(augment=-1), progress=False, save=False)
+
+
+def test_two_processes_filling_one_feature_cache_keep_each_others_chunks(tiny_dataset,
+                                                                         tmp_path):
+    """Two caches opened on the same directory before either writes (two evaluations side
+    by side): each adds its own chunk under the lock, and a cache opened afterwards holds
+    both sets of frames with the features of each. Unlocked, the second took the first's
+    chunk name and overwrote it."""
+    import shutil
+
+    from whydrive.vqa.data import FeatureCache
+    from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
+    from whydrive.vqa.train import config_for
+
+    root = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, root, ignore=shutil.ignore_patterns("features"))
+    keys = sorted(str(p.relative_to(root)) for p in (root / "images").rglob("*.jpg"))[:8]
+    mcfg = config_for("strong", input_hw=(64, 96))
+    enc = make_runtime_image_encoder(mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights,
+                                     mcfg.crop_top)
+    a, b = FeatureCache(root, enc), FeatureCache(root, enc)
+    a.ensure(keys[:4], progress=False)
+    b.ensure(keys[4:], progress=False)
+    both = FeatureCache(root, enc)
+    assert sorted(both.keys) == keys and len(both.chunks) == 2
+    for cache, part in ((a, keys[:4]), (b, keys[4:])):
+        p_own, g_own = cache.get(part)
+        p_all, g_all = both.get(part)
+        assert torch.equal(p_own, p_all) and torch.equal(g_own, g_all)

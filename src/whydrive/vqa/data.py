@@ -219,22 +219,38 @@ class FeatureCache:
 
     def _add(self, keys: list[str], pooled: list[torch.Tensor], grids: list[torch.Tensor]
              ) -> None:
+        import fcntl
+
         new_p, new_g = torch.cat(pooled), torch.cat(grids)
         self.dir.mkdir(parents=True, exist_ok=True)
-        name = f"features-{len(self.chunks):04d}.pt"
-        tmp = self.dir / (name + ".tmp")
-        torch.save({"pooled": new_p, "grid": new_g, "keys": keys}, tmp)
-        os.replace(tmp, self.dir / name)
+        index = self.dir / "index.json"
+        # Several processes may fill one cache (a test and a paraphrase evaluation side by
+        # side): under the lock each takes the next free chunk name and adds it to the
+        # index on disk, so neither overwrites the other's chunk or drops it from the index.
+        with open(self.dir / "index.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            on_disk = json.loads(index.read_text()) if index.exists() else []
+            if on_disk and not str(on_disk[0]).endswith(".pt"):
+                on_disk = []  # the first, one-file layout's index (keys), being converted
+            chunks = list(dict.fromkeys([*on_disk, *self.chunks]))
+            n = len(chunks)
+            while (self.dir / f"features-{n:04d}.pt").exists():
+                n += 1
+            name = f"features-{n:04d}.pt"
+            tmp = self.dir / f"{name}.{os.getpid()}.tmp"
+            torch.save({"pooled": new_p, "grid": new_g, "keys": keys}, tmp)
+            os.replace(tmp, self.dir / name)
+            chunks.append(name)
+            tmp = self.dir / f"index.json.{os.getpid()}.tmp"
+            tmp.write_text(json.dumps(chunks))
+            os.replace(tmp, index)
         del new_p, new_g
         # Read back mapped, as a later run would: kept in hand, a scene dataset's freshly
         # computed grids stayed in anonymous memory (14 GB; two trainings side by side ran
         # out of memory), where mapped pages are the OS's to drop and share.
         d = torch.load(self.dir / name, weights_only=True, mmap=True)
         self._append(d["keys"], d["pooled"], d["grid"])
-        self.chunks.append(name)
-        tmp = self.dir / "index.json.tmp"
-        tmp.write_text(json.dumps(self.chunks))
-        os.replace(tmp, self.dir / "index.json")
+        self.chunks = chunks
 
     def get(self, keys: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         where = [self.pos[k] for k in keys]

@@ -15,13 +15,13 @@ import argparse
 import json
 from pathlib import Path
 
-from whydrive.dataset.scene import LIGHT_AHEAD_M, LIGHT_HEAD_PX_MIN
+from whydrive.dataset.scene import LIGHT_AHEAD_M, head_seen
 from whydrive.drivelog.reader import DriveLog
 
 
 def counts(f) -> dict:
     lit = f.light_state.isin(["r", "y", "G"])
-    seen = f.light_lamps_seen.eq(3) & (f.light_y1 - f.light_y0).ge(LIGHT_HEAD_PX_MIN)
+    seen = head_seen(f.light_lamps_seen, f.light_y0, f.light_y1)
     old = lit & f.stop_line_m.between(*LIGHT_AHEAD_M)
     new = lit & f.stop_line_m.between(0.0, LIGHT_AHEAD_M[1]) & seen
     red = f.cause_asked.astype(bool) & f.cause.eq("red_light")

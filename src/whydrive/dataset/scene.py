@@ -191,6 +191,13 @@ def where(y_m: float, kind: str = "car") -> str:
     return "left_of_road" if y_m > 0 else "right_of_road"
 
 
+def head_seen(lamps_seen, y0, y1):
+    """Whether a light's head is seen whole: its three lamps in view and the head at least
+    `LIGHT_HEAD_PX_MIN` tall (NaN boxes: not seen). Scalars or arrays (a drive table's
+    columns) alike."""
+    return (lamps_seen == 3) & (y1 - y0 >= LIGHT_HEAD_PX_MIN)
+
+
 def light_view(row) -> dict | None:
     """What a frame shows of the ego's light, from its drive row (drive log version 3,
     `record.light_row`): `seen` when its three lamps are in view, nothing in front of them,
@@ -201,7 +208,7 @@ def light_view(row) -> dict | None:
         return None
     box = tuple(float(getattr(row, f"light_{c}")) for c in ("x0", "y0", "x1", "y1"))
     in_frame = box[0] == box[0]
-    seen = in_frame and int(seen_n) == 3 and box[3] - box[1] >= LIGHT_HEAD_PX_MIN
+    seen = bool(head_seen(seen_n, box[1], box[3]))
     return {"seen": seen, "in_frame": in_frame, "box": box if seen else None}
 
 

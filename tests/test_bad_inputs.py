@@ -504,6 +504,8 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
     ("serve-port-in-use", [*SERVE, "--model", MODEL, "--port", "{port}"],
      ("--port", "{port}", "in use")),
     ("serve-port-range", [*SERVE, "--model", MODEL, "--port", "70000"], "--port"),
+    ("serve-far-signals-no-traffic", [*SERVE, "--model", MODEL, "--far-signals"],
+     "--far-signals with --traffic none"),
     ("serve-db-random", [*SERVE, "--model", MODEL, "--db", f"{B}/random.db"],
      ("random.db", "not a forensic log")),
     ("serve-db-other-tables", [*SERVE, "--model", MODEL, "--db", f"{B}/other.db"],

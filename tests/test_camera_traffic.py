@@ -321,3 +321,13 @@ def test_at_the_stop_line_the_far_head_shows_the_light(cam: Camera, town01: Town
     x0, y0, x1, y1 = shot.lights.box[k]
     u, v = project(cam, pose, red)
     assert x0 < u < x1 and y0 < v < y1
+
+
+def test_traffic_of_names_a_preset_and_adds_far_heads_only_to_lights():
+    from whydrive.world.traffic import PRESETS, traffic_of
+
+    assert traffic_of("busy") == "busy"  # saved configs read as before far heads existed
+    far = traffic_of("busy", far_signals=True)
+    assert far.far_signals and far == dataclasses.replace(PRESETS["busy"], far_signals=True)
+    with pytest.raises(ValueError, match="far_signals is set with traffic none"):
+        traffic_of("none", far_signals=True)

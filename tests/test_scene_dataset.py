@@ -260,6 +260,12 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
         assert row.cause == removed and row.cause_actor_id == int(target)
         # Its original is in the dataset too, in the same segment.
         assert kept[original]["Segment"] == r["Segment"]
+        if r["Cause"] == "red_light":  # the light was left as it was: its head box holds
+            assert (r["Box"] != "") == _light_seen(row)
+            if r["Box"]:
+                box = [float(v) for v in r["Box"].split(",")]
+                assert box == pytest.approx([row.light_x0, row.light_y0, row.light_x1,
+                                             row.light_y1], abs=0.06)
         assert (out / r["PrevPath"]).exists() and "/cf_" in r["PrevPath"]
         # The cause is gone from the picture: the frame or its previous frame differs
         # (beyond JPEG noise) from the recorded one.

@@ -309,12 +309,14 @@ def test_dashboard_in_traffic_points_suggests_and_logs_scene_fields(scene_model,
     from whydrive.serve.questions import SCENE_ACTION
 
     db = tmp_path / "f.db"
-    app = create_app("expert", scene_model, "town01", db, traffic="busy")
+    # With far-side heads, as the drives of a model trained on them (`serve --far-signals`).
+    app = create_app("expert", scene_model, "town01", db, traffic="busy", far_signals=True)
     with TestClient(app) as c:
         deadline = time.monotonic() + 90
         while c.get("/api/state").json().get("frames", 0) < 3 and time.monotonic() < deadline:
             time.sleep(0.2)
         state = c.get("/api/state").json()
+        assert state["error"] is None and state["far_signals"] is True
         assert state["traffic"] == "busy" and SCENE_ACTION in state["suggested"]
         assert "longitudinal_action" in state
         for q, fam in (("Why is the car stopping?", "cause"),

@@ -48,11 +48,19 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
               traffic: str = typer.Option("none", "--traffic",
                                           help="none, light or busy: lights, cars and "
                                                "pedestrians in the live drive (ask a scene "
-                                               "model about them)")
+                                               "model about them)"),
+              far_signals: bool = typer.Option(False, "--far-signals",
+                                               help="each light also has a head across its "
+                                                    "junction, seen from the stop line (for "
+                                                    "a model trained on drives recorded with "
+                                                    "--far-signals)")
               ) -> None:
     """The passenger dashboard: live view, questions and answers, signed forensic log."""
     _within("--port", port, 1, 65535)
     _choice("--traffic", traffic, ("none", "light", "busy"))
+    if far_signals and traffic == "none":
+        _fail("--far-signals with --traffic none; expected --traffic light or busy (the far "
+              "heads are the traffic lights')")
     _out_file("--db", db)
     _at_least("--checkpoint-every", checkpoint_every, 1)
     if key is not None and key.is_dir():
@@ -76,7 +84,7 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
         # Port, log and town are checked first (cheap), then the models as they load.
         serve(agent or str(_default_agent()), model, town, host=host, port=port, db=db,
               drive=drive, key=key, checkpoint_every=checkpoint_every, witness=witness_out,
-              traffic=traffic)
+              traffic=traffic, far_signals=far_signals)
     except ValueError as e:
         _fail(f"--port: {e}" if str(e).startswith(("port ", "host ")) else str(e))
 

@@ -43,6 +43,12 @@ model beat the majority by 35, 60 and 15 points on cause, premise and distance):
 - the two distance kinds answered in sentences of their own ("The car ahead is ..." against
   "The stop line is ..."); both now answer from one set of bins.
 
+Version 3 asks about lights only as the frame shows them (drive log version 3 records the
+ego light's head in the frame, `light_view`): a light's colour, its existence and its stop
+line only where its head is seen whole, "no light" only where none of it is in the frame;
+answers about a light point at its head, counterfactual frames' red-light answers too.
+Datasets from version 2 logs keep version 2's light rule.
+
 `BuildConfig.counterfactual` adds training frames re-rendered without their cause, asked
 the cause question again (`dataset.scene_counterfactual`); they are outside the balancing,
 and the dataset's info (`meta/info.json`, "counterfactual") counts them apart.
@@ -68,7 +74,7 @@ LIGHT_HEAD_PX_MIN = 8.0
 """A light's colour is asked about where its head is at least this many pixels tall (its
 lamps then cover about two pixels each; at 640x480 and 90 degrees, about 45 m away)."""
 REFUSAL = "I can't tell that from what the car sees."
-SCENE_VERSION = 2
+SCENE_VERSION = 3
 """The scene protocol's version, recorded in every dataset's info (module docstring)."""
 
 LONGITUDINAL_PHRASE = {"stopped": "standing still", "stopping": "stopping",

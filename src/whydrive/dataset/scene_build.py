@@ -19,6 +19,7 @@ from whydrive.dataset.scene import (
     VISIBLE_PX_MIN,
     SceneQA,
     _pick,
+    light_view,
     questions,
     scene_graph,
 )
@@ -263,6 +264,11 @@ def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFr
         if len(seen):
             b = seen.iloc[0]
             box = (float(b.x0), float(b.y0), float(b.x1), float(b.y1))
+    elif cf.cause == "red_light":
+        # The light stays as it was (another cause was removed), so the row's head box holds:
+        # a red-light answer points at the head wherever the frame shows it whole.
+        view = light_view(r)
+        box = view["box"] if view is not None else None
     qa = SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
                  box, sub="cause")
     return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,

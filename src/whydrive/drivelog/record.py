@@ -101,15 +101,10 @@ def agent_path(model: str) -> Path:
 
 
 def _env_config(cfg: DriveConfig) -> EnvConfig:
-    traffic = cfg.traffic
-    if cfg.far_signals:
-        import dataclasses
+    from whydrive.world.traffic import traffic_of
 
-        from whydrive.world.traffic import TrafficConfig
-
-        traffic = dataclasses.replace(TrafficConfig.preset(cfg.traffic), far_signals=True)
     return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
-                     traffic=traffic)
+                     traffic=traffic_of(cfg.traffic, cfg.far_signals))
 
 
 def _make_policy(cfg: DriveConfig):
@@ -161,10 +156,10 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
                          f"even width and height (or --frames jpeg)")
     if cfg.traffic not in ("none", "light", "busy"):
         raise ValueError(f"traffic is {cfg.traffic!r}, expected none, light or busy")
-    if cfg.far_signals and cfg.traffic == "none":
-        raise ValueError("far_signals is set with traffic none; expected traffic light or busy "
-                         "(the far heads are the traffic lights')")
     from whydrive.world.town import Town
+    from whydrive.world.traffic import traffic_of
+
+    traffic_of(cfg.traffic, cfg.far_signals)
 
     Town.named(cfg.town)
     if cfg.driver == "agent":

@@ -172,7 +172,8 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
                seed: int = 0, torch_threads: int | None = 1,
                key_path: str | Path | None = None,
                checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
-               witness_out: str | Path | None = None, traffic: str = "none") -> FastAPI:
+               witness_out: str | Path | None = None, traffic: str = "none",
+               far_signals: bool = False) -> FastAPI:
     """The dashboard app. Threads start with the app's lifespan (uvicorn or `with
     TestClient(app)`) and stop with it. `torch_threads`: torch's intra-op threads while the
     app runs; 1 by default because the encoder, the answer head and the renderer already
@@ -213,7 +214,8 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
         ans = Answerer(explainer, log, frames_dir, encode_interval_s)
         live = LiveDrive(town, make_driver, ans.offer, ans.explain_now, width, height,
                          appearance=appearance, seed=seed,
-                         prev_offset_s=explainer.prev_offset_s, traffic=traffic)
+                         prev_offset_s=explainer.prev_offset_s, traffic=traffic,
+                         far_signals=far_signals)
         state.update(log=log, ans=ans, live=live)
         ans.start()
         live.start()
@@ -254,7 +256,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
                                "error": lv.error,
                                "suggested": state["ans"].suggestions(
                                    snap.info if snap is not None else None),
-                               "traffic": traffic,
+                               "traffic": traffic, "far_signals": far_signals,
                                "checkpoint": explainer.checkpoint_hash,
                                "replay": replay is not None,
                                "answerer": dict(state["ans"].stats)}
@@ -466,7 +468,8 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
           port: int = 8000, db: str | Path = "forensic.db",
           drive: str | Path | None = None, key: str | Path | None = None,
           checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
-          witness: str | Path | None = None, traffic: str = "none") -> None:
+          witness: str | Path | None = None, traffic: str = "none",
+          far_signals: bool = False) -> None:
     """Run the dashboard with uvicorn until interrupted (bound to localhost by default: the
     page has no authentication). Bad inputs raise ValueError before anything is served.
     uvicorn runs the app's shutdown on SIGINT and SIGTERM, which writes the last checkpoint;
@@ -476,7 +479,8 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
     check_startup(town, host, port, db, key=key, witness=witness,
                   checkpoint_every=checkpoint_every)
     app = create_app(agent, model, town, db, drive, key_path=key,
-                     checkpoint_every=checkpoint_every, witness_out=witness, traffic=traffic)
+                     checkpoint_every=checkpoint_every, witness_out=witness, traffic=traffic,
+                     far_signals=far_signals)
     # uvloop and httptools (C) instead of asyncio and h11 (pure Python), and no access log:
     # on 2 cores the event loop's own work per request is what 20 passengers wait for.
     uvicorn.run(app, host=host, port=port, log_level="info", loop="uvloop", http="httptools",

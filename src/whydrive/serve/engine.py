@@ -324,11 +324,16 @@ class LiveDrive(threading.Thread):
                                                                 None],
                  width: int = 640, height: int = 480, render_every: int = 2,
                  appearance: str = "noon", seed: int = 0, prev_offset_s: float = 0.1,
-                 traffic: str = "none") -> None:
+                 traffic: str = "none", far_signals: bool = False) -> None:
         """`on_maneuver` is called on each change of the maneuver and, in traffic, of the
-        longitudinal action (stopping, waiting, moving off, ...)."""
+        longitudinal action (stopping, waiting, moving off, ...). `far_signals`: each light
+        also has a head across its junction (`TrafficConfig.far_signals`), as in drives
+        recorded with `--far-signals`."""
+        from whydrive.world.traffic import traffic_of
+
         super().__init__(name="live-drive", daemon=True)
         self.traffic = traffic
+        self.env_traffic = traffic_of(traffic, far_signals)  # refuses far heads without lights
         self.town, self.make_driver = town, make_driver
         self.on_frame, self.on_maneuver = on_frame, on_maneuver
         self.width, self.height, self.render_every = width, height, render_every
@@ -357,7 +362,7 @@ class LiveDrive(threading.Thread):
         from whydrive.env.town_env import TownDriveEnv
         from whydrive.sensors.camera import Camera
 
-        env = TownDriveEnv(self.town, EnvConfig(traffic=self.traffic))
+        env = TownDriveEnv(self.town, EnvConfig(traffic=self.env_traffic))
         policy, reset = self.make_driver(env.config)
         probe = probe_for(policy)
         labeller = LongitudinalLabeller(env.config.dt_s * env.config.action_repeat)

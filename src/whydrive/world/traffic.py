@@ -202,6 +202,17 @@ PRESETS: dict[str, TrafficConfig] = {
 }
 
 
+def traffic_of(preset: str, far_signals: bool = False) -> str | TrafficConfig:
+    """What `EnvConfig.traffic` takes for a preset, with far-side heads or without: the name
+    itself without them, so that configs saved before far heads existed read the same."""
+    if not far_signals:
+        return preset
+    if preset == "none":
+        raise ValueError("far_signals is set with traffic none; expected traffic light or busy "
+                         "(the far heads are the traffic lights')")
+    return replace(TrafficConfig.preset(preset), far_signals=True)
+
+
 def _actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: bool
                      ) -> list[tuple[float, str, float, float, tuple[int, ...]]]:
     """SUMO's actuated program for one junction from its fixed one (per approach green,

@@ -145,6 +145,7 @@ def test_explainer_answers_by_question_points_and_refuses(scene, scene_model):
 
     _, ds, _ = scene
     ex = Explainer(scene_model)
+    assert ex.far_signals is False  # its drives drew no far-side heads
     items = [it for it in read_split(ds, "test") if it.box is not None]
     it = items[0]
     frame, prev = load_rgb(ds / it.image), load_rgb(ds / it.prev_image)
@@ -299,9 +300,11 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
 
 
 def test_dashboard_in_traffic_points_suggests_and_logs_scene_fields(scene_model, tmp_path):
+    import shutil
     import sqlite3
     import time
 
+    import torch
     from fastapi.testclient import TestClient
 
     from whydrive.serve import forensic
@@ -309,8 +312,14 @@ def test_dashboard_in_traffic_points_suggests_and_logs_scene_fields(scene_model,
     from whydrive.serve.questions import SCENE_ACTION
 
     db = tmp_path / "f.db"
-    # With far-side heads, as the drives of a model trained on them (`serve --far-signals`).
-    app = create_app("expert", scene_model, "town01", db, traffic="busy", far_signals=True)
+    # A model that learnt from drives with far-side heads gets them in the live drive too
+    # (unless `serve --no-far-signals`).
+    far_model = tmp_path / "far-model"
+    shutil.copytree(scene_model, far_model)
+    ckpt = torch.load(far_model / "model.pt", weights_only=False)
+    ckpt["world"] = {"far_signals": True}
+    torch.save(ckpt, far_model / "model.pt")
+    app = create_app("expert", far_model, "town01", db, traffic="busy")
     with TestClient(app) as c:
         deadline = time.monotonic() + 90
         while c.get("/api/state").json().get("frames", 0) < 3 and time.monotonic() < deadline:
@@ -517,3 +526,30 @@ def test_counting_pathway_sums_cells_that_follow_the_count():
         plain = StrongVQA(ModelConfig(kind="strong", use_prev_frame=False), 8, (2, 4), 16, 4,
                           dim=64).outputs(xt)
     assert "count_map" not in plain
+
+
+def test_a_model_records_whether_its_drives_drew_far_side_heads(scene, tmp_path):
+    """`dataset_world`: from each source's record, or (datasets built before sources kept
+    it) from the drive log's own config."""
+    import shutil
+
+    from whydrive.vqa.train import dataset_world
+
+    drives, ds, _ = scene
+    assert dataset_world(ds) == {"far_signals": False}
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    assert [src["far_signals"] for src in info["sources"]] == [False, False]
+    copy = tmp_path / "ds"
+    (copy / "meta").mkdir(parents=True)
+    far_drive = tmp_path / "far-drive"
+    shutil.copytree(drives[1] / "meta", far_drive / "meta")
+    dinfo = json.loads((far_drive / "meta" / "info.json").read_text())
+    dinfo["config"]["far_signals"] = True
+    (far_drive / "meta" / "info.json").write_text(json.dumps(dinfo))
+    old = [{k: v for k, v in src.items() if k != "far_signals"} for src in info["sources"]]
+    old[1]["path"] = str(far_drive)
+    (copy / "meta" / "info.json").write_text(json.dumps({**info, "sources": old}))
+    assert dataset_world(copy) == {"far_signals": True}
+    info["sources"][0]["far_signals"] = True
+    (copy / "meta" / "info.json").write_text(json.dumps(info))
+    assert dataset_world(copy) == {"far_signals": True}

@@ -49,11 +49,12 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
                                           help="none, light or busy: lights, cars and "
                                                "pedestrians in the live drive (ask a scene "
                                                "model about them)"),
-              far_signals: bool = typer.Option(False, "--far-signals",
+              far_signals: bool = typer.Option(None, "--far-signals/--no-far-signals",
+                                               show_default="as the model's drives",
                                                help="each light also has a head across its "
-                                                    "junction, seen from the stop line (for "
-                                                    "a model trained on drives recorded with "
-                                                    "--far-signals)")
+                                                    "junction, seen from the stop line; by "
+                                                    "default, in traffic, as in the drives "
+                                                    "the scene model learnt from")
               ) -> None:
     """The passenger dashboard: live view, questions and answers, signed forensic log."""
     _within("--port", port, 1, 65535)

@@ -102,7 +102,8 @@ def load_frames(drives: list[str | Path]) -> tuple[pd.DataFrame, list[dict]]:
         parts.append(df)
         sources.append({"path": str(Path(d)), "town": log.town, "seed": log.info["seed"],
                         "driver": log.info["driver"], "episodes": len(log.episodes),
-                        "fps": log.fps, "index": i})
+                        "fps": log.fps, "index": i,
+                        "far_signals": bool((log.info.get("config") or {}).get("far_signals"))})
     if not parts:
         raise ValueError("no finished episodes in the given drives")
     return pd.concat(parts, ignore_index=True), sources

@@ -173,7 +173,7 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
                key_path: str | Path | None = None,
                checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
                witness_out: str | Path | None = None, traffic: str = "none",
-               far_signals: bool = False) -> FastAPI:
+               far_signals: bool | None = None) -> FastAPI:
     """The dashboard app. Threads start with the app's lifespan (uvicorn or `with
     TestClient(app)`) and stop with it. `torch_threads`: torch's intra-op threads while the
     app runs; 1 by default because the encoder, the answer head and the renderer already
@@ -183,10 +183,13 @@ def create_app(agent_dir: str | Path, model_dir: str | Path, town: str, db_path:
     The log is signed (signing.py) with the key in `key_path` (default: `default_key_path()`),
     made when the app starts if there is none: a checkpoint every `checkpoint_every` records
     and one when the app stops; with `witness_out`, each checkpoint's signed head is also
-    appended to that file."""
+    appended to that file. `far_signals` (far-side light heads in the live drive): by
+    default as in the drives the explainer learnt from, in traffic."""
     from whydrive.vqa.explainer import Explainer
 
     explainer = Explainer(model_dir)
+    if far_signals is None:
+        far_signals = explainer.far_signals and traffic != "none"
     make_driver = _make_driver(agent_dir)
     replay = Replay(drive_dir) if drive_dir is not None else None
     db_path = Path(db_path)
@@ -469,7 +472,7 @@ def serve(agent: str | Path, model: str | Path, town: str, host: str = "127.0.0.
           drive: str | Path | None = None, key: str | Path | None = None,
           checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
           witness: str | Path | None = None, traffic: str = "none",
-          far_signals: bool = False) -> None:
+          far_signals: bool | None = None) -> None:
     """Run the dashboard with uvicorn until interrupted (bound to localhost by default: the
     page has no authentication). Bad inputs raise ValueError before anything is served.
     uvicorn runs the app's shutdown on SIGINT and SIGTERM, which writes the last checkpoint;

@@ -69,6 +69,9 @@ class Explainer:
         # or a maneuver protocol. Checkpoints before the field: a scene one refuses.
         self.protocol = ckpt.get("protocol") or ("scene" if REFUSAL in self.answers
                                                  else "maneuver")
+        # The world it learnt from: with far-side light heads (drives recorded with
+        # `--far-signals`), which a live drive should then draw too.
+        self.far_signals = bool((ckpt.get("world") or {}).get("far_signals", False))
         self.geometry = GridGeometry(tuple(ckpt["frame_hw"]), cfg.crop_top,
                                      cfg.pointer_hw(tuple(ckpt["grid_hw"]))) \
             if self.grounding else None

@@ -193,6 +193,24 @@ def _dataset_info(data: str | Path) -> dict:
     return json.loads(info.read_text()) if info.exists() else {}
 
 
+def dataset_world(data: str | Path) -> dict:
+    """What of the world a dataset's frames show that a live drive must show too: whether
+    its drives drew far-side light heads (`TrafficConfig.far_signals`; any of them). From
+    each source's record, or, for datasets built before sources kept it, from the drive
+    log's own config where the drive is still there."""
+    from whydrive.drivelog.writer import INFO_PATH
+
+    far = False
+    for src in _dataset_info(data).get("sources", []):
+        f = src.get("far_signals")
+        if f is None:
+            info = Path(src["path"]) / INFO_PATH
+            f = info.exists() and bool(
+                (json.loads(info.read_text()).get("config") or {}).get("far_signals"))
+        far = far or bool(f)
+    return {"far_signals": far}
+
+
 def default_image_swap(data: str | Path) -> float:
     """0.5 for datasets whose questions fix their answers (the paper protocol), else 0."""
     return 0.5 if _dataset_info(data).get("protocol") == "paper" else 0.0
@@ -578,7 +596,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
                if start_scores else {}),
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
             "frame_hw": list(frame_hw), "refusal": _refusal(items, answers, sentences),
-            "protocol": _dataset_info(data).get("protocol"),
+            "protocol": _dataset_info(data).get("protocol"), "world": dataset_world(data),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)

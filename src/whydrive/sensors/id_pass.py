@@ -26,6 +26,7 @@ the near plane), at full resolution.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import moderngl
 import numpy as np
@@ -112,7 +113,28 @@ def empty_boxes(n: int) -> ActorBoxes:
                       np.full(n, np.inf, np.float32))
 
 
-def project_boxes(clip: np.ndarray, placed: Placed, width: int, height: int,
+class Boxes3D(Protocol):
+    """Upright 3D boxes as `project_boxes` reads them: the floor centre, yaw and size of each
+    (`Placed` actors, or a frame's light heads in `light_boxes`)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    yaw: np.ndarray
+
+    @property
+    def box_length(self) -> np.ndarray: ...
+
+    @property
+    def box_width(self) -> np.ndarray: ...
+
+    @property
+    def height(self) -> np.ndarray: ...
+
+    def __len__(self) -> int: ...
+
+
+def project_boxes(clip: np.ndarray, placed: Boxes3D, width: int, height: int,
                   near: float) -> np.ndarray:
     """2D boxes (k, 4) in frame pixels of the placed actors' 3D boxes, clipped to the frame,
     NaN where none of a box is in front of the near plane or inside the frame."""

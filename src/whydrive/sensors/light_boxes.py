@@ -62,7 +62,8 @@ def no_lights(n: int = 0) -> LightBoxes:
 
 @dataclass(frozen=True, eq=False)
 class _Heads:
-    """The heads as `project_boxes` takes boxes: floor centre, yaw and size."""
+    """The heads as `project_boxes` takes boxes (`id_pass.Boxes3D`): floor centre, yaw and
+    size."""
 
     x: np.ndarray
     y: np.ndarray

@@ -255,6 +255,21 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
     res = json.loads(r.output.strip().splitlines()[-1])
     assert "per_family" in res and "grounding" in res and "cause_confusion" in res
     assert (tmp_path / "rep" / "report.md").read_text().count("| ") > 10
+    # Every question's prediction, for reading the misses: the same accuracy and confusion.
+    import csv
+
+    with (tmp_path / "rep" / "predictions.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    items = read_split(ds, "test")
+    assert [int(r["question_id"]) for r in rows] == [it.question_id for it in items]
+    assert sum(int(r["correct"]) for r in rows) / len(rows) == pytest.approx(res["accuracy"])
+    assert all((r["predicted"] == r["answer"]) == (r["correct"] == "1") for r in rows)
+    cc = res["cause_confusion"]
+    for r in rows:
+        if r["family"] == "cause" and r["predicted_cause"]:
+            i, j = cc["labels"].index(r["cause"]), cc["labels"].index(r["predicted_cause"])
+            assert cc["matrix"][i][j] > 0
+    assert all(r["point"] for r in rows)  # the grounding head points for every question
     # On another machine the dataset a model names is often absent (a committed model's
     # runs/...): its majority answers then come from --train-data, with a clear word if not.
     import shutil

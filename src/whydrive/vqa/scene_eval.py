@@ -313,4 +313,32 @@ def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarra
               "![cause confusion](cause_confusion.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
     (out / "metrics.json").write_text(json.dumps(res, indent=1))
+    write_predictions(out / "predictions.csv", items, probs, answers, evidence)
     return out / "report.md"
+
+
+PREDICTION_COLUMNS = ("question_id", "image", "family", "question", "answer", "predicted",
+                      "confidence", "correct", "cause", "predicted_cause", "actor_id", "box",
+                      "point")
+
+
+def write_predictions(path: Path, items: list[Item], probs: np.ndarray, answers: list[str],
+                      evidence: list[Evidence] | None) -> None:
+    """One row per question: what was asked, the answer, the model's answer and its
+    probability, the causes both name, the object's box and the evidence point (frame
+    pixels; empty without a grounding head), for reading the misses one by one."""
+    import csv
+
+    top = probs.argmax(1)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(PREDICTION_COLUMNS)
+        for i, it in enumerate(items):
+            pred = answers[int(top[i])]
+            named = cause_of_answer(pred) if it.family == "cause" else None
+            w.writerow([it.question_id, it.image, it.family, it.question, it.answer, pred,
+                        f"{float(probs[i, top[i]]):.4f}", int(pred == it.answer), it.cause,
+                        named or "", it.actor_id,
+                        "" if it.box is None else ",".join(f"{v:.1f}" for v in it.box),
+                        "" if evidence is None else
+                        ",".join(f"{v:.1f}" for v in evidence[i].point)])

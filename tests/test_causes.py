@@ -93,6 +93,23 @@ def test_two_hazards_each_enough_are_found_together(probe):
     assert max(abs(v) for v in c.effects.values()) < 0.05
 
 
+def test_waiting_at_the_red_line_the_light_is_the_cause(probe):
+    # Stopped 2 m short of the red stop line for someone crossing 3 m ahead: without them
+    # the car rolls up to the line (a command 0.7 towards going, the old rule's cause) and
+    # waits there for the light, so the light is what it waits for. 10 m from the line,
+    # the same pedestrian is the cause.
+    at_line = scene(light=(2.0, "r"), walker=3.0)
+    c = causes_of(probe, at_line, CFG)
+    assert c.throttle < 0 and c.effects["pedestrian"] > 0.3
+    assert c.cause == "red_light" and c.joint
+    held = causes_of(probe, remove_hazard(at_line, "pedestrian", CFG), CFG)
+    assert held.throttle > 0  # rolls up to the line, no further: still a red light ahead
+    far = causes_of(probe, scene(light=(10.0, "r"), walker=3.0), CFG)
+    assert far.cause == "pedestrian" and not far.joint
+    # With the light green the pedestrian is the cause wherever the car is.
+    assert causes_of(probe, scene(light=(2.0, "G"), walker=3.0), CFG).cause == "pedestrian"
+
+
 def test_removals_touch_only_their_hazard():
     o = scene(v=3.0, lead=9.0, light=(20.0, "r"), walker=7.0, ped=5.0, parked=12.0,
               bend=1 / 30)

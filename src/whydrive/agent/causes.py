@@ -25,6 +25,14 @@ A hazard is a cause when its removal moves the longitudinal command (throttle, -
 to +1 full throttle) by more than `CAUSE_MARGIN` towards going; the primary cause is the one
 whose removal moves it most, and `none` when no removal does (a slow start, say). Each
 hazard's effect (command with it removed minus the command as driven) is kept.
+
+Near a red stop line (within `AT_LINE_M`) the light is the cause even where another
+hazard's removal moves the command more: a car that stopped 2 m short of the line for
+someone on the crossing beyond it would, without them, roll up to the line and wait there
+for the light. Counting that roll as going named the pedestrian, not the light, in 573 of
+the 973 pedestrian frames of the expert's 20 town02 drives (59%), each with the car
+standing 2 m short of its red line, and so disagreed with the obvious reading
+(`benchmarks/cause_agreement.py`: the nearest of light and pedestrian).
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from whydrive.config import EnvConfig
-from whydrive.env.hazards import HAZARD_ABSENT, N_HAZARD
+from whydrive.env.hazards import HAZARD_ABSENT, LIGHT_RANGE_M, N_HAZARD
 
 LONGITUDINAL_ACTIONS = ("stopped", "stopping", "slowing_down", "keeping_speed", "speeding_up",
                         "starting")
@@ -55,6 +63,9 @@ ACCEL_ON_MPS2 = 0.4
 ACCEL_OFF_MPS2 = 0.2
 CAUSE_MARGIN = 0.3
 """A removal must move the throttle command (-1..1) this much towards going to count."""
+AT_LINE_M = 4.0
+"""A car this near its red (or yellow) stop line waits for the light: removing anything
+else lets it roll up to the line at most, which is no going (`causes_of`)."""
 CURVE_KAPPA = 1.0 / 200.0
 """Waypoints bending tighter than a 200 m radius somewhere ahead: there is a curve to remove."""
 
@@ -164,9 +175,11 @@ def remove_hazard(obs: np.ndarray, hazard: str, config: EnvConfig) -> np.ndarray
 class Causes:
     """Why the car does what it does at one tick: `cause` (one of CAUSES); per hazard the
     change of the throttle command when it alone is removed (`effects`, 0.0 for a hazard not
-    present); `throttle`, the command as driven; `joint`: True when no single removal
-    mattered but removing every present hazard did (the cause is then the one that alone
-    holds the car back most)."""
+    present); `throttle`, the command as driven; `joint`: True when the cause holds the car
+    together with another hazard: no single removal mattered but removing every present
+    hazard did (the cause is then the one that alone holds the car back most), or the car
+    waits at a red stop line, where another hazard's removal would only let it roll up to
+    the line (the cause is then the light)."""
 
     cause: str
     effects: dict[str, float]
@@ -176,6 +189,11 @@ class Causes:
 
 Probe = Callable[[np.ndarray], np.ndarray]
 """obs -> action, without changing the driver's state (`probe_for`)."""
+
+
+def _stop_line_m(obs: np.ndarray, config: EnvConfig) -> float:
+    """The front bumper's distance to the next stop line (m), as the observation has it."""
+    return float(obs[_state_size(config) + 4]) * LIGHT_RANGE_M
 
 
 def _without(obs: np.ndarray, hazards, config: EnvConfig) -> np.ndarray:
@@ -202,6 +220,9 @@ def causes_of(probe: Probe, obs: np.ndarray, config: EnvConfig,
         effects[h] = round(throttle(remove_hazard(obs, h, config)) - base, 4)
     best = max(HAZARDS, key=lambda h: effects[h])
     if effects[best] > margin:
+        if best != "red_light" and "red_light" in present and \
+                _stop_line_m(obs, config) <= AT_LINE_M:
+            return Causes("red_light", effects, base, joint=True)
         return Causes(best, effects, base)
     if len(present) > 1:
         free = throttle(_without(obs, present, config))

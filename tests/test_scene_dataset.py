@@ -317,3 +317,23 @@ def test_the_dashboard_suggests_the_colour_question_where_the_head_is_seen():
     assert LIGHT_QUESTION in suggestions(True, info(**seen, stop_line_m=3.0))
     assert LIGHT_QUESTION in suggestions(True, info())  # no light box: the old rule
     assert LIGHT_QUESTION not in suggestions(True, info(stop_line_m=3.0))
+
+
+def test_traffic_drives_record_the_causes_definition_and_resume_only_under_it(scene, tmp_path):
+    import shutil
+
+    from whydrive.agent.causes import CAUSES_VERSION
+    from whydrive.drivelog.writer import INFO_PATH, DriveLogWriter
+
+    drives, _, _ = scene
+    info = DriveLog(drives[0]).info
+    assert info["causes_version"] == CAUSES_VERSION
+    # A log of the earlier definition (no field) is not resumed under this one.
+    old = tmp_path / "old"
+    shutil.copytree(drives[0] / "meta", old / "meta")
+    (old / INFO_PATH).write_text(json.dumps({k: v for k, v in info.items()
+                                             if k != "causes_version"}))
+    mine = {k: v for k, v in info.items() if k not in ("format", "version")}
+    with pytest.raises(ValueError, match="field 'causes_version' differs"):
+        DriveLogWriter.create(old, mine)
+    DriveLogWriter.create(drives[0], mine)  # its own info: resumes

@@ -63,6 +63,9 @@ ACCEL_ON_MPS2 = 0.4
 ACCEL_OFF_MPS2 = 0.2
 CAUSE_MARGIN = 0.3
 """A removal must move the throttle command (-1..1) this much towards going to count."""
+CAUSES_VERSION = 2
+"""The causes' definition, recorded in traffic drive logs (`causes_version`): 2 adds the
+red stop line rule (`AT_LINE_M`); logs without the field follow version 1."""
 AT_LINE_M = 4.0
 """A car this near its red (or yellow) stop line waits for the light: removing anything
 else lets it roll up to the line at most, which is no going (`causes_of`)."""

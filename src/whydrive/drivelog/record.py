@@ -454,9 +454,16 @@ def _info(cfg: DriveConfig) -> dict:
     # The route count is left out: episode k depends only on the seed and k, so a drive
     # can be extended with more routes later.
     config = {k: v for k, v in to_dict(cfg).items() if k != "routes"}
-    return {"town": cfg.town, "seed": cfg.seed, "driver": cfg.driver, "model": cfg.model,
+    info = {"town": cfg.town, "seed": cfg.seed, "driver": cfg.driver, "model": cfg.model,
             "fps": cfg.fps, "config": config,
             "env_config": to_dict(_env_config(cfg))}
+    if cfg.traffic != "none":
+        # Which definition the logged causes follow: a drive logged under another one
+        # refuses to resume (the writer's info check) rather than mix the two.
+        from whydrive.agent.causes import CAUSES_VERSION
+
+        info["causes_version"] = CAUSES_VERSION
+    return info
 
 
 def record_drives(cfg: DriveConfig, out: str | Path, workers: int = 1,

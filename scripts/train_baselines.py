@@ -16,7 +16,6 @@ they differ).
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 
 
@@ -34,6 +33,7 @@ def main() -> None:
 
     import torch
 
+    from whydrive.vqa.scene_eval import baseline_train_config
     from whydrive.vqa.train import baseline, config_for, train_config_for, train_vqa
 
     torch.set_flush_denormal(True)  # as `whydrive vqa train` runs
@@ -42,8 +42,7 @@ def main() -> None:
     mcfg = config_for("strong", args.data, **kw)
     tcfg = train_config_for("strong", args.data, split="train", seed=args.seed,
                             epochs=args.epochs, select=args.select)
-    # As `vqa.scene_eval.evaluate_scene` trains them: one head, from scratch, no image swap.
-    bt = replace(tcfg, members=1, image_swap=0.0, init=None)
+    bt = baseline_train_config(tcfg)  # as `vqa evaluate` trains them
     for which in args.which:
         train_vqa(args.data, args.out / which, baseline(mcfg, which), bt, progress=True,
                   save=True)

@@ -157,6 +157,12 @@ def grounding_scores(items: list[Item], evidence: list[Evidence]) -> dict:
     return out
 
 
+def baseline_train_config(tcfg: TrainConfig) -> TrainConfig:
+    """How a scene baseline trains beside a model trained with `tcfg`: one head, from
+    scratch, no image swap."""
+    return replace(tcfg, members=1, image_swap=0.0, init=None)
+
+
 def baseline_model(model_dir: Path, data: Path, mcfg: ModelConfig, tcfg: TrainConfig,
                    which: str, progress: bool):
     """A baseline trained like the model, kept beside it (`MODEL/baselines/WHICH`) and used
@@ -197,7 +203,7 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
         for which in ("question_only", "image_only"):
-            bt = replace(tcfg, members=1, image_swap=0.0, init=None)  # from scratch
+            bt = baseline_train_config(tcfg)
             bm, b = baseline_model(Path(model_dir), tdata, baseline(mcfg, which), bt, which,
                                    progress)
             bp, _ = predict_scene(bm, b, data, items, progress)

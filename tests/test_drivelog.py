@@ -169,3 +169,22 @@ def test_killed_drive_keeps_finished_episodes_and_resumes(tmp_path):
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["episodes"] == 3 and summary["recorded_now"] == 3 - len(done)
+
+
+def test_a_traffic_drive_draws_far_side_heads_unless_told_not_to(tmp_path):
+    # The committed explainer learnt a world where every light has a far-side head; a
+    # drive in traffic records that world unless --no-far-signals says otherwise.
+    out = tmp_path / "drive"
+    args = [sys.executable, "-m", "whydrive.cli", "drive", "--town", "town02", "--driver",
+            "expert", "--routes", "1", "--seed", "3", "--width", "96", "--height", "72",
+            "--fps", "10", "--route-max-m", "250", "--traffic", "light", "--no-video",
+            "--out", str(out)]
+    res = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert DriveLog(out).info["config"]["far_signals"] is True
+    # The same directory under --no-far-signals is another drive: refused, nothing lost.
+    res = subprocess.run([*args, "--no-far-signals"], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode != 0 and "holds a different drive" in res.stderr
+    assert DriveLog(out).info["config"]["far_signals"] is True
+    assert len(DriveLog(out).episodes) == 1

@@ -52,10 +52,12 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                       help="none, light or busy: SUMO's cars, parked cars, "
                                            "pedestrians and lights; frames then also record "
                                            "the actors in view and the causes"),
-          far_signals: bool = typer.Option(False, "--far-signals",
+          far_signals: bool = typer.Option(None, "--far-signals/--no-far-signals",
+                                           show_default="on in traffic",
                                            help="in traffic: each light also has a head "
                                                 "across the junction, seen from the stop "
-                                                "line")) -> None:
+                                                "line (the committed explainer's world)")
+          ) -> None:
     """Record drives: the camera's frames (an H.264 video per episode, or JPEG files), every
     step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
     intervention on the driver's own policy). Rerunning the same command resumes an
@@ -87,6 +89,12 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if far_signals and traffic == "none":
         _fail("--far-signals with --traffic none; expected --traffic light or busy (the far "
               "heads are the traffic lights')")
+    if far_signals is None:
+        # On by default in traffic: a car stopped at its line sees no near-side head (it is
+        # above and behind the windscreen), so without the far one no frame at a red line
+        # shows its cause. DriveConfig's own default stays off, so logs recorded before
+        # the flag read as they were recorded.
+        far_signals = traffic != "none"
     if frames is None:
         frames = "video" if video else "jpeg"
     else:

@@ -14,9 +14,9 @@ import dataclasses
 import json
 from pathlib import Path
 
+from whydrive.vqa.checkpoint import load_checkpoint
 from whydrive.vqa.data import mirror_text, read_split
 from whydrive.vqa.evaluate import predict, score
-from whydrive.vqa.train import load_checkpoint
 
 
 def main() -> None:

@@ -15,10 +15,11 @@ from dataclasses import replace
 from pathlib import Path
 
 from whydrive.config import from_dict
+from whydrive.vqa.checkpoint import load_checkpoint
 from whydrive.vqa.data import read_split
 from whydrive.vqa.models import ModelConfig
+from whydrive.vqa.recipes import TrainConfig, baseline
 from whydrive.vqa.scene_eval import baseline_model, predict_scene, score_scene
-from whydrive.vqa.train import TrainConfig, baseline, load_checkpoint
 
 
 def main(argv: list[str] | None = None) -> None:

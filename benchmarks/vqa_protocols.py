@@ -19,7 +19,8 @@ from whydrive.dataset.build import BuildConfig, build_dataset
 from whydrive.drivelog.record import DriveConfig, record_drives
 from whydrive.vqa.evaluate import evaluate_vqa
 from whydrive.vqa.faithfulness import faithfulness, write_faithfulness_report
-from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+from whydrive.vqa.recipes import TrainConfig, config_for
+from whydrive.vqa.train import train_vqa
 
 AGENT = str(Path(__file__).resolve().parents[1] / "models" / "agent-town01")
 # A drive resumes only under an identical config, model path included: the town01 drive is

@@ -33,8 +33,9 @@ def main() -> None:
 
     import torch
 
+    from whydrive.vqa.recipes import baseline, config_for, train_config_for
     from whydrive.vqa.scene_eval import baseline_train_config
-    from whydrive.vqa.train import baseline, config_for, train_config_for, train_vqa
+    from whydrive.vqa.train import train_vqa
 
     torch.set_flush_denormal(True)  # as `whydrive vqa train` runs
 

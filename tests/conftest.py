@@ -51,14 +51,14 @@ def one_torch_thread() -> Iterator[None]:
 
 def small_strong():
     """The strong model's ModelConfig at test size (`SMALL_STRONG`)."""
-    from whydrive.vqa.train import config_for
+    from whydrive.vqa.recipes import config_for
 
     return config_for("strong", **SMALL_STRONG)
 
 
 def small_training(**kw):
     """A TrainConfig at test size (`SMALL_TRAINING`, `kw` on top)."""
-    from whydrive.vqa.train import TrainConfig
+    from whydrive.vqa.recipes import TrainConfig
 
     return TrainConfig(**{**SMALL_TRAINING, **kw})
 

@@ -92,7 +92,8 @@ def _drive(root: Path, episodes: int = 1) -> Path:
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory) -> Path:
     from whydrive.serve.forensic import ForensicLog
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
 
     ws = tmp_path_factory.mktemp("bad-inputs")
     (ws / "cwd").mkdir()  # the working directory of every row: stray writes are caught
@@ -607,7 +608,7 @@ def test_the_table_covers_every_command():
 
 def test_train_init_goes_on_from_the_checkpoint(ws, tmp_path):
     """`vqa train --init`: the start's model config and weights, the start scored first."""
-    from whydrive.vqa.train import load_checkpoint
+    from whydrive.vqa.checkpoint import load_checkpoint
 
     start = ws / "good" / "model"
     result = runner.invoke(app, ["vqa", "train", "--data", str(ws / "good" / "ds"), "--init",

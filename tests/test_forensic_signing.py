@@ -393,7 +393,8 @@ def tiny_model(tmp_path_factory) -> Path:
     from PIL import Image
 
     from whydrive.dataset.vqa_ad import import_vqa_ad
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
 
     ws = tmp_path_factory.mktemp("tiny")
     rows = []

@@ -53,7 +53,7 @@ def checkpoint(tmp_path_factory):
     """An untrained faithful-recipe checkpoint (2 heads) whose output layers are scaled up,
     so that its answers are as confident as a trained model's, not flat."""
     from whydrive.bench.vqa import synthetic_checkpoint
-    from whydrive.vqa.train import CHECKPOINT_FILE
+    from whydrive.vqa.checkpoint import CHECKPOINT_FILE
 
     d = synthetic_checkpoint(tmp_path_factory.mktemp("ck"), members=2, n_answers=12,
                              crop_top=CROP, input_hw=HW)

@@ -24,7 +24,8 @@ from whydrive.vqa.refusal import fit_refusal
 def scene_model(scene, tmp_path_factory):
     """A grounding strong model (the scene defaults, on a small input) trained on the
     scene dataset's train split."""
-    from whydrive.vqa.train import config_for, train_config_for, train_vqa
+    from whydrive.vqa.recipes import config_for, train_config_for
+    from whydrive.vqa.train import train_vqa
 
     _, ds, _ = scene
     out = tmp_path_factory.mktemp("scene-model") / "m"
@@ -195,9 +196,9 @@ def test_vqa_refusal_refits_only_the_refusal(scene, scene_model, tmp_path):
 
     from whydrive.cli import app
     from whydrive.dataset.scene import template_key
+    from whydrive.vqa.checkpoint import load_checkpoint
     from whydrive.vqa.encoders import SentenceEmbeddings
     from whydrive.vqa.refusal import RefusalModel
-    from whydrive.vqa.train import load_checkpoint
 
     _, ds, _ = scene
     shutil.copytree(scene_model, tmp_path / "m")
@@ -410,10 +411,12 @@ def test_fine_cells_keep_the_stride_16_grid_and_point_on_it(scene, tmp_path):
     ONNX Runtime and the explainer alike."""
     import torch
 
+    from whydrive.vqa.checkpoint import load_checkpoint
     from whydrive.vqa.encoders import make_image_encoder, pack_fine, unpack_fine
     from whydrive.vqa.explainer import Explainer
     from whydrive.vqa.onnx_encoder import make_runtime_head, make_runtime_image_encoder
-    from whydrive.vqa.train import config_for, load_checkpoint, train_config_for, train_vqa
+    from whydrive.vqa.recipes import config_for, train_config_for
+    from whydrive.vqa.train import train_vqa
 
     coarse, fine = torch.randn(2, 5, 3, 4), torch.randn(2, 3, 6, 8)
     c2, f2 = unpack_fine(pack_fine(coarse, fine), 5)
@@ -548,7 +551,7 @@ def test_a_model_records_whether_its_drives_drew_far_side_heads(scene, tmp_path)
     it) from the drive log's own config."""
     import shutil
 
-    from whydrive.vqa.train import dataset_world
+    from whydrive.vqa.recipes import dataset_world
 
     drives, ds, _ = scene
     assert dataset_world(ds) == {"far_signals": False}

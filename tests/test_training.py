@@ -41,7 +41,8 @@ def tiny_dataset(tmp_path_factory, town01) -> Path:
 
 
 def _train(data: Path, seed: int) -> dict:
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
 
     return train_vqa(data, "", config_for("strong", input_hw=(64, 96)),
                      TrainConfig(epochs=2, members=2, seed=seed, patience=5), progress=False,
@@ -62,7 +63,9 @@ def test_same_seed_gives_the_same_weights_bit_for_bit(tiny_dataset):
 
 
 def test_weights_are_stored_in_float16_and_load_as_the_evaluated_model(tiny_dataset, tmp_path):
-    from whydrive.vqa.train import TrainConfig, config_for, load_checkpoint, train_vqa
+    from whydrive.vqa.checkpoint import load_checkpoint
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
 
     ckpt = train_vqa(tiny_dataset, tmp_path / "m", config_for("strong", input_hw=(64, 96)),
                      TrainConfig(epochs=1, members=1), progress=False)
@@ -76,7 +79,7 @@ def test_weights_are_stored_in_float16_and_load_as_the_evaluated_model(tiny_data
 
 
 def test_defaults_are_the_faithful_recipe():
-    from whydrive.vqa.train import TrainConfig, config_for, train_config_for
+    from whydrive.vqa.recipes import TrainConfig, config_for, train_config_for
 
     assert BuildConfig().prev_offset_s == 0.3 and BuildConfig().boundary_extra == 0.4
     strong = config_for("strong")
@@ -135,7 +138,8 @@ def test_augmented_frames_are_cached_per_variant_and_drawn_alike_for_frame_and_p
     from whydrive.vqa.augment import Draw, augment_key, parse_key
     from whydrive.vqa.data import FeatureCache
     from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
-    from whydrive.vqa.train import TrainConfig, config_for, train_vqa
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
 
     frame = "images/town01/c0_s0_f1.jpg"
     key = augment_key(2, frame, "mirror:" + frame, crop=False)
@@ -177,7 +181,7 @@ def test_two_processes_filling_one_feature_cache_keep_each_others_chunks(tiny_da
 
     from whydrive.vqa.data import FeatureCache
     from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
-    from whydrive.vqa.train import config_for
+    from whydrive.vqa.recipes import config_for
 
     root = tmp_path / "ds"
     shutil.copytree(tiny_dataset, root, ignore=shutil.ignore_patterns("features"))

@@ -8,16 +8,12 @@ import pytest
 import torch
 from conftest import one_torch_thread, own_build_config, small_strong, small_training
 
+from whydrive.vqa.checkpoint import CHECKPOINT_VERSION, load_checkpoint
 from whydrive.vqa.encoders import VGG19Encoder, load_rgb
 from whydrive.vqa.evaluate import expected_calibration_error, score, wilson
 from whydrive.vqa.explainer import Explainer
-from whydrive.vqa.train import (
-    CHECKPOINT_VERSION,
-    baseline,
-    config_for,
-    load_checkpoint,
-    train_vqa,
-)
+from whydrive.vqa.recipes import baseline, config_for
+from whydrive.vqa.train import train_vqa
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +30,9 @@ def paper_dataset(own_drives, tmp_path_factory):
 def test_question_only_model_solves_the_paper_protocol(paper_dataset):
     """PAPER.md s.6: each paper question names its action, so the question alone gives the
     answer; a question-only model with a working tokenizer gets all of them."""
+    from whydrive.vqa.checkpoint import model_from_checkpoint
     from whydrive.vqa.data import read_split
     from whydrive.vqa.evaluate import predict
-    from whydrive.vqa.train import model_from_checkpoint
 
     # The paper's layers at half width, without dropout: on its 5 questions this converges
     # within 7 epochs from every seed tried (0-4), in a fraction of the full model's time.
@@ -83,7 +79,7 @@ def test_checkpoint_explains_itself_and_answers(checkpoint, own_dataset, tmp_pat
 
 
 def test_members_answer_with_their_mean_probabilities(own_dataset, tmp_path):
-    from whydrive.vqa.train import Ensemble, model_from_checkpoint
+    from whydrive.vqa.checkpoint import Ensemble, model_from_checkpoint
 
     data = own_dataset
     with one_torch_thread():
@@ -117,7 +113,7 @@ def test_members_answer_with_their_mean_probabilities(own_dataset, tmp_path):
 def test_training_can_start_from_a_checkpoint(checkpoint, own_dataset, tmp_path):
     import dataclasses
 
-    from whydrive.vqa.train import model_from_checkpoint
+    from whydrive.vqa.checkpoint import model_from_checkpoint
 
     _, start = load_checkpoint(checkpoint)
     with one_torch_thread():

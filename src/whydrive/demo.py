@@ -128,7 +128,8 @@ def step_datasets(console: Console, out: Path, drives: dict[str, Path]) -> dict[
 
 
 def step_vqa(console: Console, out: Path, datasets: dict[str, Path]) -> dict[str, dict]:
-    from whydrive.vqa.train import config_for, train_config_for, train_vqa
+    from whydrive.vqa.recipes import config_for, train_config_for
+    from whydrive.vqa.train import train_vqa
 
     results = {}
     for name, kind, protocol in (("paper", "paper", "paper"),

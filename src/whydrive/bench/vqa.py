@@ -178,15 +178,15 @@ def synthetic_checkpoint(out: str | Path | None = None, kind: str = "strong",
     import torch
 
     from whydrive.config import to_dict
-    from whydrive.vqa.data import Vocabulary
-    from whydrive.vqa.train import (
+    from whydrive.vqa.checkpoint import (
         CHECKPOINT_FILE,
         CHECKPOINT_FORMAT,
         CHECKPOINT_VERSION,
         Ensemble,
         build_model,
-        config_for,
     )
+    from whydrive.vqa.data import Vocabulary
+    from whydrive.vqa.recipes import config_for
 
     model_kw = {"crop_top": 0.4, "input_hw": (192, 448), **model_kw}
     cfg = config_for(kind, **model_kw)

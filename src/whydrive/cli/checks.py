@@ -147,7 +147,7 @@ def _vqa_dir(model: Path | None, flag: str = "--model", scene: bool = False) -> 
 
 
 def _vqa_checkpoint(model: Path) -> dict:
-    from whydrive.vqa.train import load_checkpoint
+    from whydrive.vqa.checkpoint import load_checkpoint
 
     try:
         return load_checkpoint(model)[1]

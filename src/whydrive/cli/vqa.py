@@ -109,7 +109,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     if patience is not None:
         _at_least("--patience", patience, 0)
     if select is not None:
-        from whydrive.vqa.train import SELECT_SCORES
+        from whydrive.vqa.recipes import SELECT_SCORES
 
         _choice("--select", select, SELECT_SCORES)
     if image_swap is not None:
@@ -175,7 +175,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             seed = int((start.get("train_config") or {}).get("seed", 0))
     seed = 0 if seed is None else seed
     _torch_setup()
-    from whydrive.vqa.train import config_for, train_config_for, train_vqa
+    from whydrive.vqa.recipes import config_for, train_config_for
+    from whydrive.vqa.train import train_vqa
 
     with _removed_on_failure(out):
         try:
@@ -268,7 +269,7 @@ def vqa_refusal(model: Path = typer.Option(..., "--model", help="checkpoint dire
     change to the calibration), keeping its weights; prints the old and new calibration."""
     _vqa_checkpoint(model)
     _torch_setup()
-    from whydrive.vqa.train import refit_refusal
+    from whydrive.vqa.refusal import refit_refusal
 
     try:
         typer.echo(json.dumps(refit_refusal(model, data)))
@@ -311,7 +312,7 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
     _out_dir("--out", out)
     _torch_setup()
     from whydrive.vqa.crossval import cross_validate
-    from whydrive.vqa.train import config_for, train_config_for
+    from whydrive.vqa.recipes import config_for, train_config_for
 
     tcfg = train_config_for(model, data, seed=seed)
     if init is not None:

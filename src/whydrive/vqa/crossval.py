@@ -17,7 +17,8 @@ from pathlib import Path
 
 from whydrive.vqa.evaluate import evaluate_vqa, wilson
 from whydrive.vqa.models import ModelConfig
-from whydrive.vqa.train import TrainConfig, baseline, train_vqa
+from whydrive.vqa.recipes import TrainConfig, baseline
+from whydrive.vqa.train import train_vqa
 
 
 def fold_splits(data: str | Path, split: str, folds: int) -> list[tuple[str, str]]:

@@ -19,18 +19,13 @@ import torch
 
 from whydrive.config import from_dict
 from whydrive.dataset.protocols import maneuver_of_answer
+from whydrive.vqa.checkpoint import load_checkpoint
 from whydrive.vqa.data import FeatureCache, Item, Vocabulary, read_split
 from whydrive.vqa.encoders import SentenceEmbeddings, load_rgb
 from whydrive.vqa.models import ModelConfig
 from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
-from whydrive.vqa.train import (
-    Batcher,
-    TrainConfig,
-    baseline,
-    examples,
-    load_checkpoint,
-    train_vqa,
-)
+from whydrive.vqa.recipes import TrainConfig, baseline
+from whydrive.vqa.train import Batcher, examples, train_vqa
 from whydrive.world.maneuver import MANEUVERS
 
 CATEGORY_LABELS = {"go_straight": "Go straight", "turn_left": "Turn left",
@@ -180,7 +175,7 @@ def evaluate_vqa(model_dir: str | Path, data: str | Path, split: str = "test",
             bt = replace(tcfg, members=1, init=None)
             bt = replace(bt, image_swap=0.0) if which == "image_only" else bt
             b = train_vqa(tdata, "", baseline(mcfg, which), bt, progress=progress, save=False)
-            from whydrive.vqa.train import model_from_checkpoint
+            from whydrive.vqa.checkpoint import model_from_checkpoint
 
             bm = model_from_checkpoint(b)
             res["baselines"][which] = score(items, predict(bm, b, data, items, progress),

@@ -14,6 +14,7 @@ import torch
 import xxhash
 
 from whydrive.dataset.build import PREV_OFFSET_S
+from whydrive.vqa.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from whydrive.vqa.data import Vocabulary
 from whydrive.vqa.grounding import Evidence, GridGeometry, decode
 from whydrive.vqa.models import ModelConfig
@@ -23,7 +24,6 @@ from whydrive.vqa.onnx_encoder import (
     make_runtime_sentences,
 )
 from whydrive.vqa.refusal import REFUSAL, RefusalModel
-from whydrive.vqa.train import CHECKPOINT_FILE, load_checkpoint
 
 
 def _frame_key(frame: np.ndarray) -> bytes:

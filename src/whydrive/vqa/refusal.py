@@ -22,10 +22,19 @@ weighted equally, an L2 pull on `a`), and at answer time the refusal's probabili
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
+
+from whydrive.config import from_dict
+from whydrive.vqa.checkpoint import CHECKPOINT_FILE, load_checkpoint
+from whydrive.vqa.data import Item, read_split
+from whydrive.vqa.encoders import SentenceEmbeddings
+from whydrive.vqa.models import ModelConfig
+from whydrive.vqa.recipes import TrainConfig
 
 REFUSAL = "I can't tell that from what the car sees."
 
@@ -117,3 +126,52 @@ def fit_refusal(questions: list[str], kinds: list[str], answerable: list[bool],
            "threshold": s0, "slope": a}
     return RefusalModel(tuple(np.array(qs)[ok].tolist()), emb[ok], a, s0,
                         answers.index(REFUSAL), cal)
+
+
+def training_refusal(items: list[Item], answers: list[str],
+                     sentences: SentenceEmbeddings | None) -> dict | None:
+    """The far-question refusal (`vqa.refusal`), calibrated on the training questions of a
+    dataset with an unanswerable family; None otherwise."""
+    from whydrive.dataset.scene import template_key
+
+    if sentences is None or not any(i.family for i in items):
+        return None
+    model = fit_refusal([i.question for i in items],
+                        [template_key(i.question) or i.question for i in items],
+                        [i.family != "unanswerable" for i in items],
+                        lambda qs: sentences(qs).numpy(), answers)
+    return None if model is None else model.to_dict()
+
+
+def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict:
+    """Re-fit a trained scene model's far-question refusal from its training questions
+    (`data`, default the dataset it was trained on), keeping everything else: after a change
+    to the calibration, without retraining. Rewrites the checkpoint in place; returns the
+    old and new calibration."""
+    _, ckpt = load_checkpoint(model_dir)
+    file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
+    kind = from_dict(ModelConfig, ckpt["model_config"]).kind
+    if kind != "strong":
+        raise ValueError(f"{file}: model_config.kind is {kind!r}; expected a strong model "
+                         f"(the refusal compares the question's sentence embedding)")
+    for field in ("train_config", "dataset"):
+        if not ckpt.get(field):
+            raise ValueError(f"{file}: field {field!r} is missing; expected a checkpoint "
+                             f"written by `whydrive vqa train`")
+    data = Path(data or ckpt["dataset"])
+    tcfg = from_dict(TrainConfig, ckpt["train_config"])
+    try:
+        items = read_split(data, tcfg.split)
+    except ValueError as e:
+        raise ValueError(f"{e}; expected the scene dataset {file} was trained on") from None
+    new = training_refusal(items, ckpt["answers"], SentenceEmbeddings())
+    if new is None:
+        raise ValueError(f"{data}: split {tcfg.split!r} has no scene family or no "
+                         f"unanswerable question; expected the scene dataset {file} was "
+                         f"trained on")
+    old = (ckpt.get("refusal") or {}).get("calibration")
+    ckpt["refusal"] = new
+    tmp = file.with_name(file.name + ".tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, file)
+    return {"old": old, "new": new["calibration"]}

@@ -21,6 +21,7 @@ import torch
 
 from whydrive.config import from_dict
 from whydrive.dataset.scene import CAUSE_ANSWER, FAMILIES, REFUSAL
+from whydrive.vqa.checkpoint import load_checkpoint, model_from_checkpoint
 from whydrive.vqa.data import Item, read_split
 from whydrive.vqa.encoders import load_rgb
 from whydrive.vqa.evaluate import (
@@ -31,14 +32,9 @@ from whydrive.vqa.evaluate import (
 )
 from whydrive.vqa.grounding import Evidence, GridGeometry, decode, iou, pointing_hit
 from whydrive.vqa.models import ModelConfig
+from whydrive.vqa.recipes import TrainConfig, baseline
 from whydrive.vqa.refusal import RefusalModel
-from whydrive.vqa.train import (
-    TrainConfig,
-    baseline,
-    load_checkpoint,
-    model_from_checkpoint,
-    train_vqa,
-)
+from whydrive.vqa.train import train_vqa
 
 CAUSES = ("red_light", "lead_car", "pedestrian", "parked_car", "curve", "none")
 _CAUSE_OF_ANSWER = {a: c for c, a in CAUSE_ANSWER.items()}

@@ -1,9 +1,6 @@
 """Training VQA models on cached image features, with a validation split of whole segments,
-early stopping, temperature scaling, and a self-describing checkpoint.
-
-A checkpoint directory holds `model.pt`: weights, both configs, vocabulary, answer list,
-temperature, format version, seed and the dataset it was trained on. Loading one that does
-not match this code (format, version, config fields, tensor shapes) says so in one sentence.
+early stopping and temperature scaling, into a self-describing checkpoint
+(`vqa.checkpoint`). The configs and each model kind's defaults are `vqa.recipes`.
 """
 
 from __future__ import annotations
@@ -22,204 +19,27 @@ from torch import nn
 from tqdm import tqdm
 
 from whydrive.config import from_dict, to_dict
+from whydrive.vqa.checkpoint import (
+    CHECKPOINT_FILE,
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    Ensemble,
+    build_model,
+    load_checkpoint,
+)
 from whydrive.vqa.data import FeatureCache, Item, Vocabulary, mirror_text, read_split
 from whydrive.vqa.encoders import SentenceEmbeddings, load_rgb
 from whydrive.vqa.grounding import GridGeometry, cell_targets
-from whydrive.vqa.models import ModelConfig, PaperVQA, StrongVQA
+from whydrive.vqa.models import ModelConfig
 from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
-
-CHECKPOINT_FORMAT = "whydrive.vqa"
-CHECKPOINT_VERSION = 2
-"""2: the previous frame is 0.1 s earlier (was 3 frames), `prev_offset` gone."""
-CHECKPOINT_FILE = "model.pt"
-
-
-SELECT_SCORES = ("loss", "accuracy")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    split: str = "train"
-    epochs: int = 60
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    patience: int = 8
-    """Epochs without a better validation score before stopping."""
-    select: str = "loss"  # one of SELECT_SCORES
-    """The validation score that picks the epoch kept: "loss" (cross-entropy) or "accuracy".
-    A scene model's validation loss turns up after its second epoch while its accuracy still
-    climbs (temperature scaling, fitted after, restores the calibration loss selection
-    guards)."""
-    val_fraction: float = 0.2
-    """Share of each category's segments held out for validation (whole segments)."""
-    converged_loss: float = 2e-3
-    """Stop early once the validation loss is below this: nothing is left to learn."""
-    min_steps_per_epoch: int = 20
-    """Small datasets (the paper's 250 frames) repeat within an epoch to reach this."""
-    image_swap: float = 0.0
-    """Share of training examples whose image is replaced by another example's (answer
-    kept). Under the paper's protocol the question alone fixes the answer, and the image is
-    a shortcut the LSTM never has to beat: 250 town01 frames are learnt in a few epochs and
-    unseen town02 frames then sway the answer (72/100 without swapping). Swapping makes the
-    model learn the question. Leave it at 0 where answers depend on the image."""
-    group_by_frame: bool = False
-    """Batches hold whole frames' questions (frames shuffled, then all their questions), so
-    the strong model computes each frame's features once for all of them: the scene
-    protocol asks ~5 questions a frame."""
-    point_weight: float = 1.0
-    """Grounding models: weight of the pointer's cross-entropy beside the answer's (1)."""
-    box_weight: float = 1.0
-    """Grounding models: weight of the box regression (smooth L1, grid cells)."""
-    objectness_weight: float = 0.2
-    """Grounding models: weight of the objectness (is the answer about an object)."""
-    members: int = 1
-    """Answer heads trained alike from seeds `seed`, `seed + 1`, ...; the model answers with
-    their mean probabilities. They share the frozen image features, so each extra member
-    costs one more training run but next to nothing per answer."""
-    seed: int = 0
-    augment: int = 0
-    """Augmented versions of each training frame (`whydrive.vqa.augment`: colour jitter,
-    a crop unless the model points at boxes, blur, JPEG), each cached like a frame;
-    training draws the frame or one of them per frame and epoch. 0: none."""
-    init: str | None = None
-    """A checkpoint directory to start from (fine-tuning, e.g. a model trained on whydrive's
-    frames then on CARLA's): member k starts from its member k (mod its count). It must be
-    of the same model config, with the dataset's answers in the same order."""
-
-
-class Ensemble(nn.Module):
-    """Members of one architecture; the output is the log of their mean probabilities, so a
-    caller's `softmax(model(batch) / T)` is the (temperature-scaled) averaged answer."""
-
-    def __init__(self, members: list[nn.Module]) -> None:
-        super().__init__()
-        self.members = nn.ModuleList(members)
-        self.cfg = members[0].cfg
-
-    def forward(self, batch: dict) -> torch.Tensor:
-        p = torch.stack([torch.softmax(m(batch), dim=1) for m in self.members]).mean(0)
-        return torch.log(p.clamp_min(1e-12))
-
-    def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
-        """The members' mean: answer probabilities (as `forward`), attention weights,
-        pointer heat maps (the log of the mean of their softmaxes), boxes and objectness
-        logits (means)."""
-        outs = [m.outputs(batch) for m in self.members]
-        p = torch.stack([torch.softmax(o["logits"], dim=1) for o in outs]).mean(0)
-        res = {"logits": torch.log(p.clamp_min(1e-12))}
-        if "attention" in outs[0]:
-            res["attention"] = torch.stack([o["attention"] for o in outs]).mean(0)
-        if "ground" in outs[0]:
-            heat = torch.stack([torch.softmax(o["ground"], dim=1) for o in outs]).mean(0)
-            res["ground"] = torch.log(heat.clamp_min(1e-12))
-            res["box"] = torch.stack([o["box"] for o in outs]).mean(0)
-            res["objectness"] = torch.stack([o["objectness"] for o in outs]).mean(0)
-        return res
-
-
-STRONG_MODEL = {"image_encoder": "efficientnet-lite0", "crop_top": 0.4, "input_hw": (192, 448)}
-"""The strong model's defaults (issue 7's faithful recipe): a level camera's horizon is the
-middle row, so cutting the top 40% before a 192x448 input gives the road six rows of grid
-cells instead of three (answer-action agreement on the agent's town02 drives 0.952 -> 0.968).
-EfficientNet-Lite0 rather than Lite2 (issue 13): on the same drives, dataset and seeds it
-answered as well (neutral test 0.994 against 0.993; single heads 0.990 +- 0.003 against
-0.990 +- 0.002; `benchmarks/vqa_seeds.py`) in 8.7 ms a frame against 12.3, which brings one
-answer's p95 from 21 to 17 ms (`whydrive bench vqa`)."""
-STRONG_TRAINING = {"lr": 3e-4, "patience": 2, "members": 3}
-"""The strong model's training defaults: the recipe's learning rate and patience, and three
-answer heads (issue 7 used five: 0.968 -> 0.9705 for one -> five; three keep the committed
-checkpoint under 25 MB in float16)."""
-
-
-SCENE_MODEL = {"image_encoder": "efficientnet-lite0+s16", "input_hw": (256, 448),
-               "crop_top": 0.2, "mirror_augment": False, "grounding": True}
-"""The strong model's defaults on a scene dataset: traffic lights' heads stand above the
-horizon, which the maneuver recipe's 40% cut removes, so only the top 20% (sky) goes, and
-a taller input keeps the same scale; the grounding head points at the answer's object.
-Lite0 because each answer encodes a frame and its previous frame within a 40 ms bar: at
-256x448 on two cores it takes 15 ms a frame, Lite2 21 ms. Its last stride-16 block rides
-along (`+s16`): attention, pointer and box head run over 16x28 cells, since pedestrians
-and lamps are often smaller than a stride-32 cell (issue 17, one dataset and seed: best
-validation accuracy 0.721 in six epochs -> 0.752 in three; test 0.764 against the stride-32
-model's 0.720, which was selected on loss). Mirroring is off: the
-scene answers hold few left/right words, and mirrored features would double the 12 GB
-cache."""
-
-
-def paper_config(**kw) -> ModelConfig:
-    return ModelConfig(kind="paper", use_prev_frame=False, mirror_augment=False, **kw)
-
-
-def strong_config(**kw) -> ModelConfig:
-    return ModelConfig(kind="strong", **{**STRONG_MODEL, **kw})
-
-
-def config_for(kind: str, data: str | Path | None = None, **kw) -> ModelConfig:
-    """A model kind's defaults (the strong model's for a scene dataset when `data` is one),
-    `kw` on top."""
-    if kind == "paper":
-        return paper_config(**kw)
-    if kind == "strong":
-        if data is not None and _dataset_info(data).get("protocol") == "scene":
-            return strong_config(**{**SCENE_MODEL, **kw})
-        return strong_config(**kw)
-    raise ValueError(f"model is {kind!r}, expected paper or strong")
-
-
-SCENE_TRAINING = {"group_by_frame": True, "batch_size": 64, "lr": 5e-4, "members": 1,
-                  "epochs": 12, "select": "accuracy"}
-"""The strong model's training defaults on a scene dataset: batches of whole frames (each
-frame's features computed once for its ~5 questions) and one answer head: an epoch of
-82k questions takes minutes on two cores, not seconds. The epoch is picked on validation
-accuracy: the loss turns up after the first or second epoch while accuracy still climbs
-(stride-32 model: 0.697, 0.706, 0.719, 0.710, 0.721, 0.719 at validation losses 0.695,
-0.695, 0.677, 0.858, 0.929, 0.950)."""
-
-
-def train_config_for(kind: str, data: str | Path | None = None, **kw) -> TrainConfig:
-    """The training defaults of a model kind, `kw` (None values ignored) on top; the image
-    swap defaults to what the dataset's protocol needs (`default_image_swap`)."""
-    base = dict(STRONG_TRAINING) if kind == "strong" else {}
-    if data is not None:
-        base["image_swap"] = default_image_swap(data)
-        if kind == "strong" and _dataset_info(data).get("protocol") == "scene":
-            base.update(SCENE_TRAINING)
-    return TrainConfig(**{**base, **{k: v for k, v in kw.items() if v is not None}})
-
-
-def _dataset_info(data: str | Path) -> dict:
-    info = Path(data) / "meta" / "info.json"
-    return json.loads(info.read_text()) if info.exists() else {}
-
-
-def dataset_world(data: str | Path) -> dict:
-    """What of the world a dataset's frames show that a live drive must show too: whether
-    its drives drew far-side light heads (`TrafficConfig.far_signals`; any of them). From
-    each source's record, or, for datasets built before sources kept it, from the drive
-    log's own config where the drive is still there."""
-    from whydrive.drivelog.writer import INFO_PATH
-
-    far = False
-    for src in _dataset_info(data).get("sources", []):
-        f = src.get("far_signals")
-        if f is None:
-            info = Path(src["path"]) / INFO_PATH
-            f = info.exists() and bool(
-                (json.loads(info.read_text()).get("config") or {}).get("far_signals"))
-        far = far or bool(f)
-    return {"far_signals": far}
-
-
-def default_image_swap(data: str | Path) -> float:
-    """0.5 for datasets whose questions fix their answers (the paper protocol), else 0."""
-    return 0.5 if _dataset_info(data).get("protocol") == "paper" else 0.0
-
-
-def dataset_prev_offset(data: str | Path) -> float | None:
-    """How much earlier a dataset's previous frames are (s); None where it does not say."""
-    value = _dataset_info(data).get("prev_offset_s")
-    return None if value is None else float(value)
+from whydrive.vqa.recipes import (
+    SELECT_SCORES,
+    TrainConfig,
+    dataset_info,
+    dataset_prev_offset,
+    dataset_world,
+)
+from whydrive.vqa.refusal import training_refusal
 
 
 def split_segments(items: list[Item], fraction: float, seed: int) -> tuple[list, list]:
@@ -332,13 +152,6 @@ class Batcher:
             g = self.geometry.to_grid(box)
             self._targets[key] = None if g is None else cell_targets(g, self.geometry.grid_hw)
         return self._targets[key]
-
-
-def build_model(cfg: ModelConfig, channels: int, grid_hw: tuple[int, int], vocab: Vocabulary,
-                n_answers: int) -> nn.Module:
-    if cfg.kind == "paper":
-        return PaperVQA(cfg, channels, len(vocab.tokens), n_answers)
-    return StrongVQA(cfg, channels, grid_hw, SentenceEmbeddings.dim, n_answers)
 
 
 def _logits(model: nn.Module, batcher: Batcher, exs: list[Example], bs: int = 256,
@@ -595,8 +408,8 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
             **({"start_scores": start_scores if tcfg.members > 1 else start_scores[0]}
                if start_scores else {}),
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
-            "frame_hw": list(frame_hw), "refusal": _refusal(items, answers, sentences),
-            "protocol": _dataset_info(data).get("protocol"), "world": dataset_world(data),
+            "frame_hw": list(frame_hw), "refusal": training_refusal(items, answers, sentences),
+            "protocol": dataset_info(data).get("protocol"), "world": dataset_world(data),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:
         out.mkdir(parents=True, exist_ok=True)
@@ -625,129 +438,3 @@ def _init_weights(model: nn.Module, ckpt: dict, init: str, mcfg: ModelConfig,
     return [m.state_dict() for m in members]
 
 
-def _refusal(items: list[Item], answers: list[str], sentences: SentenceEmbeddings | None
-             ) -> dict | None:
-    """The far-question refusal (`vqa.refusal`), calibrated on the training questions of a
-    dataset with an unanswerable family; None otherwise."""
-    from whydrive.dataset.scene import template_key
-    from whydrive.vqa.refusal import fit_refusal
-
-    if sentences is None or not any(i.family for i in items):
-        return None
-    model = fit_refusal([i.question for i in items],
-                        [template_key(i.question) or i.question for i in items],
-                        [i.family != "unanswerable" for i in items],
-                        lambda qs: sentences(qs).numpy(), answers)
-    return None if model is None else model.to_dict()
-
-
-def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict:
-    """Re-fit a trained scene model's far-question refusal from its training questions
-    (`data`, default the dataset it was trained on), keeping everything else: after a change
-    to the calibration, without retraining. Rewrites the checkpoint in place; returns the
-    old and new calibration."""
-    _, ckpt = load_checkpoint(model_dir)
-    file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
-    kind = from_dict(ModelConfig, ckpt["model_config"]).kind
-    if kind != "strong":
-        raise ValueError(f"{file}: model_config.kind is {kind!r}; expected a strong model "
-                         f"(the refusal compares the question's sentence embedding)")
-    for field in ("train_config", "dataset"):
-        if not ckpt.get(field):
-            raise ValueError(f"{file}: field {field!r} is missing; expected a checkpoint "
-                             f"written by `whydrive vqa train`")
-    data = Path(data or ckpt["dataset"])
-    tcfg = from_dict(TrainConfig, ckpt["train_config"])
-    try:
-        items = read_split(data, tcfg.split)
-    except ValueError as e:
-        raise ValueError(f"{e}; expected the scene dataset {file} was trained on") from None
-    new = _refusal(items, ckpt["answers"], SentenceEmbeddings())
-    if new is None:
-        raise ValueError(f"{data}: split {tcfg.split!r} has no scene family or no "
-                         f"unanswerable question; expected the scene dataset {file} was "
-                         f"trained on")
-    old = (ckpt.get("refusal") or {}).get("calibration")
-    ckpt["refusal"] = new
-    tmp = file.with_name(file.name + ".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, file)
-    return {"old": old, "new": new["calibration"]}
-
-
-def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict]:
-    """The model and its checkpoint dict, from a directory or a model.pt file. Anything that
-    is not a whydrive VQA checkpoint of this version raises ValueError in one sentence."""
-    path = Path(path)
-    file = path / CHECKPOINT_FILE if path.is_dir() else path
-    expected = f"expected a directory written by `whydrive vqa train` (holding {CHECKPOINT_FILE})"
-    if not file.exists():
-        raise ValueError(f"{path}: no VQA checkpoint ({CHECKPOINT_FILE}); {expected}")
-    if file.is_dir():
-        raise ValueError(f"{file}: is a directory, not a VQA checkpoint file; {expected}")
-    if file.stat().st_size == 0:
-        raise ValueError(f"{file}: the file is empty, not a VQA checkpoint; {expected}")
-    try:
-        ckpt = torch.load(file, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError, ... here
-        reason = (str(e).splitlines() or [type(e).__name__])[0].strip().split(". ")[0][:120]
-        raise ValueError(f"{file}: not a readable PyTorch checkpoint ({reason}); "
-                         f"{expected}") from None
-    return model_from_checkpoint(ckpt, str(file)), ckpt
-
-
-def model_from_checkpoint(ckpt: dict, where: str = "checkpoint") -> nn.Module:
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        got = (f"field 'format' is {ckpt.get('format')!r}" if isinstance(ckpt, dict)
-               else f"it holds a {type(ckpt).__name__}")
-        raise ValueError(f"{where}: not a whydrive VQA checkpoint ({got}, expected "
-                         f"{CHECKPOINT_FORMAT!r})")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{where}: checkpoint version {ckpt.get('version')!r} does not match "
-                         f"this code (version {CHECKPOINT_VERSION}); retrain it")
-    # The fields every checkpoint of this version holds, with their types.
-    fields = {"model_config": dict, "vocab": list, "answers": list, "image_channels": int,
-              "grid_hw": list, "state_dict": dict, "temperature": (int, float)}
-    for key, kind in fields.items():
-        value = ckpt.get(key)
-        if not isinstance(value, kind) or isinstance(value, bool):
-            got = "missing" if key not in ckpt else f"a {type(value).__name__}"
-            raise ValueError(f"{where}: field {key!r} is {got}, expected "
-                             f"{getattr(kind, '__name__', 'a number')}; the checkpoint is "
-                             f"damaged, retrain it")
-    if not ckpt["answers"] or len(ckpt["grid_hw"]) != 2:
-        raise ValueError(f"{where}: fields 'answers' and 'grid_hw' must be a non-empty list and "
-                         f"[h, w]; the checkpoint is damaged, retrain it")
-    mcfg = from_dict(ModelConfig, ckpt["model_config"], where=f"{where}: model_config")
-    if mcfg.kind not in ("paper", "strong"):
-        raise ValueError(f"{where}: model_config.kind is {mcfg.kind!r}, expected paper or strong")
-    if mcfg.vgg_weights and not Path(mcfg.vgg_weights).is_file():
-        raise ValueError(f"{where}: model_config.vgg_weights names {mcfg.vgg_weights}, which "
-                         f"is not there; the VGG-19 weights must stay where they were at "
-                         f"training")
-    vocab = Vocabulary.from_tokens(ckpt["vocab"])
-    try:
-        members = [build_model(mcfg, ckpt["image_channels"], tuple(ckpt["grid_hw"]), vocab,
-                               len(ckpt["answers"])) for _ in range(int(ckpt.get("members", 1)))]
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{where}: model_config cannot build a {mcfg.kind} model "
-                         f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-    if not members:
-        raise ValueError(f"{where}: field 'members' is {ckpt.get('members')!r}, expected at "
-                         f"least 1")
-    model = members[0] if len(members) == 1 else Ensemble(members)
-    try:
-        model.load_state_dict(ckpt["state_dict"])
-    except (RuntimeError, TypeError, AttributeError) as e:
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ValueError(f"{where}: weights do not match this code's {mcfg.kind} model "
-                         f"({first})") from None
-    return model.eval()
-
-
-def baseline(cfg: ModelConfig, which: str) -> ModelConfig:
-    if which == "question_only":
-        return replace(cfg, use_image=False)
-    if which == "image_only":
-        return replace(cfg, use_question=False)
-    raise ValueError(which)

@@ -172,8 +172,8 @@ def test_killed_drive_keeps_finished_episodes_and_resumes(tmp_path):
 
 
 def test_a_traffic_drive_draws_far_side_heads_unless_told_not_to(tmp_path):
-    # The committed explainer learnt a world where every light has a far-side head; a
-    # drive in traffic records that world unless --no-far-signals says otherwise.
+    # A drive in traffic gives every light a far-side head (so its red-light frames show
+    # their cause) unless --no-far-signals says otherwise.
     out = tmp_path / "drive"
     args = [sys.executable, "-m", "whydrive.cli", "drive", "--town", "town02", "--driver",
             "expert", "--routes", "1", "--seed", "3", "--width", "96", "--height", "72",

@@ -52,11 +52,11 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                       help="none, light or busy: SUMO's cars, parked cars, "
                                            "pedestrians and lights; frames then also record "
                                            "the actors in view and the causes"),
-          far_signals: bool = typer.Option(None, "--far-signals/--no-far-signals",
-                                           show_default="on in traffic",
-                                           help="in traffic: each light also has a head "
-                                                "across the junction, seen from the stop "
-                                                "line (the committed explainer's world)")
+          far_signals: bool | None = typer.Option(None, "--far-signals/--no-far-signals",
+                                                  show_default="on in traffic",
+                                                  help="in traffic: each light also has a "
+                                                       "head across the junction, seen "
+                                                       "from the stop line")
           ) -> None:
     """Record drives: the camera's frames (an H.264 video per episode, or JPEG files), every
     step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
@@ -90,10 +90,10 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         _fail("--far-signals with --traffic none; expected --traffic light or busy (the far "
               "heads are the traffic lights')")
     if far_signals is None:
-        # On by default in traffic: a car stopped at its line sees no near-side head (it is
-        # above and behind the windscreen), so without the far one no frame at a red line
-        # shows its cause. DriveConfig's own default stays off, so logs recorded before
-        # the flag read as they were recorded.
+        # On by default in traffic: a car stopped at its line has the near-side head above
+        # its view, so without the far one 7% of red-light cause frames show their light
+        # (README, "Far-side heads"); with it all do. DriveConfig's own default stays off,
+        # so logs recorded before the flag read as they were recorded.
         far_signals = traffic != "none"
     if frames is None:
         frames = "video" if video else "jpeg"

@@ -130,8 +130,8 @@ def fit_refusal(questions: list[str], kinds: list[str], answerable: list[bool],
 
 def training_refusal(items: list[Item], answers: list[str],
                      sentences: SentenceEmbeddings | None) -> dict | None:
-    """The far-question refusal (`vqa.refusal`), calibrated on the training questions of a
-    dataset with an unanswerable family; None otherwise."""
+    """The far-question refusal (`fit_refusal`) as a checkpoint stores it, calibrated on the
+    training questions of a dataset with an unanswerable family; None otherwise."""
     from whydrive.dataset.scene import template_key
 
     if sentences is None or not any(i.family for i in items):

@@ -6,6 +6,7 @@ import csv
 import filecmp
 import json
 import re
+from collections import Counter
 
 import pytest
 
@@ -235,7 +236,8 @@ def test_counterfactual_draws_go_on_for_the_causes_that_drop_out():
 def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path):
     """`--counterfactual N`: training frames whose cause is an actor or a red light come
     again re-rendered without it, answered with the cause the driver's policy gives in that
-    world, which is never the removed one; the rest of the dataset is as without them."""
+    world, which is never the removed one. The training split's cause family is balanced
+    with them counted in; the rest of the dataset is as without them."""
     import numpy as np
     from PIL import Image
 
@@ -248,7 +250,28 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
     cf = [r for r in rows if "/cf_" in r["Path"]]
     assert len(cf) == info["frames"] > 0
     assert not any("/cf_" in r["Path"] for r in _rows(out, "test"))
-    assert [r for r in rows if "/cf_" not in r["Path"]] == _rows(ds, "train")
+    def others(rs, families=("cause",)):
+        # (Question ids count the questions before them, cause questions included.)
+        return [{k: v for k, v in r.items() if k != "Question_ID"} for r in rs
+                if r["Family"] not in families]
+
+    assert others(r for r in rows if "/cf_" not in r["Path"]) == others(_rows(ds, "train"))
+    assert others(_rows(out, "test"), ()) == others(_rows(ds, "test"), ())
+    # The cause questions of the frames recorded are taken around what the counterfactual
+    # frames already answer: the family's answers, both together, as even as the counts
+    # allow, and the card counts them together.
+    regular = Counter(r["Answer"] for r in rows if r["Family"] == "cause"
+                      and "/cf_" not in r["Path"])
+    without = Counter(r["Answer"] for r in _rows(ds, "train") if r["Family"] == "cause")
+    from_cf = Counter(r["Answer"] for r in cf)
+    both = regular + from_cf
+    assert sum(regular.values()) == sum(without.values())
+    card = json.loads((out / "meta" / "info.json").read_text())["families"]["train"]["cause"]
+    assert card["questions"] == sum(both.values())
+    assert card["counterfactual_questions"] == len(cf)
+    assert max(both.values()) <= max((without + from_cf).values())
+    top = from_cf.most_common(1)[0][0]
+    assert regular[top] <= without[top]
     kept = {r["Path"]: r for r in rows}
     for r in cf:
         name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_([a-z_]+?)(\d+)\.jpg",
@@ -296,6 +319,28 @@ def test_training_majority_slack_keeps_more_of_a_family_with_a_rare_answer():
         shares = {a: kept.count(a) / len(kept) for a in set(kept)}
         assert max(shares.values()) <= 0.25 + slack + 1e-9
         assert kept.count("amber") == 100  # every rare answer is kept either way
+
+
+def test_a_family_is_balanced_around_the_answers_it_already_holds():
+    """`balanced_take(prior=...)`: the counterfactual frames' cause questions, mostly
+    "nothing", are already in the family; the take then fills the other answers up to them
+    first, and takes the prior's answer only once the others reach it."""
+    import numpy as np
+
+    from whydrive.dataset.scene_build import balanced_take
+
+    answers = ["none"] * 500 + ["red"] * 500 + ["ped"] * 40
+    rng = np.random.default_rng(0)
+    kept = Counter(answers[i] for i in balanced_take(answers, 600, rng, Counter(none=300)))
+    assert kept == Counter(ped=40, red=430, none=130)  # level 430 over the prior's 300
+    kept = Counter(answers[i] for i in balanced_take(answers, 200, rng, Counter(none=300)))
+    assert kept == Counter(ped=40, red=160)  # below the prior's level: none of it taken
+    # Without a prior it is the plain water-filling.
+    kept = Counter(answers[i] for i in balanced_take(answers, 600, rng))
+    assert kept == Counter(ped=40, red=280, none=280)
+    # The budget is kept exactly, and no candidate twice.
+    idx = balanced_take(answers, 601, rng, Counter(none=3, other=1000))
+    assert len(idx) == len(set(idx)) == 601
 
 
 def test_the_dashboard_suggests_the_colour_question_where_the_head_is_seen():

@@ -25,14 +25,27 @@ from whydrive.dataset.scene import (
 )
 
 
-def balanced_take(answers: list[str], budget: int, rng: np.random.Generator) -> list[int]:
+def balanced_take(answers: list[str], budget: int, rng: np.random.Generator,
+                  prior: Counter | None = None) -> list[int]:
     """Indices of `answers` (one per candidate) to keep: `budget` in all, the answers as even
-    as their counts allow (water-filling), chosen at random within each answer."""
+    as their counts allow (water-filling), chosen at random within each answer.
+
+    `prior` counts answers the family already holds from elsewhere (the counterfactual
+    frames' cause questions): the water is then filled on top of them, so an answer they
+    give often is taken less often here."""
     by: dict[str, list[int]] = {}
     for i, a in enumerate(answers):
         by.setdefault(a, []).append(i)
+    left = min(budget, len(answers))
+    if prior:
+        takes = _fill_over(by, left, prior)
+        out = []
+        for a in sorted(by):
+            idx = by[a]
+            out.extend(idx[j] for j in rng.choice(len(idx), size=takes[a], replace=False))
+        return sorted(out)
     keys = sorted(by, key=lambda a: (len(by[a]), a))
-    left, out = min(budget, len(answers)), []
+    out = []
     for n, a in enumerate(keys):
         share = left // (len(keys) - n)
         take = min(share, len(by[a]))
@@ -40,6 +53,33 @@ def balanced_take(answers: list[str], budget: int, rng: np.random.Generator) -> 
         out.extend(idx[j] for j in rng.choice(len(idx), size=take, replace=False))
         left -= take
     return sorted(out)
+
+
+def _fill_over(by: dict[str, list[int]], budget: int, prior: Counter) -> dict[str, int]:
+    """How many of each answer to take so that prior + take is as level as the candidates
+    allow, `budget` in all: the highest level L at which the takes still fit, then one more
+    for the answers (alphabetical) that can reach L + 1 while budget is left."""
+    room = {a: len(v) for a, v in by.items()}
+
+    def takes(level: int) -> dict[str, int]:
+        return {a: max(0, min(room[a], level - prior.get(a, 0))) for a in room}
+
+    lo, hi = 0, max(room.values(), default=0) + max(prior.values(), default=0)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if sum(takes(mid).values()) <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    out = takes(lo)
+    left = budget - sum(out.values())
+    for a in sorted(room):
+        if left <= 0:
+            break
+        if out[a] < room[a] and prior.get(a, 0) + out[a] == lo:
+            out[a] += 1
+            left -= 1
+    return out
 
 
 def entropy_and_majority(answers: list[str]) -> dict:
@@ -172,43 +212,73 @@ def build_scene_dataset(drives, out, cfg) -> dict:
     keep: dict[int, list[SceneQA]] = {}
     families_card: dict[str, dict] = {}
     target = round(size * QUESTIONS_PER_FRAME / len(FAMILIES))
+
+    def take(split: str, f: str, prior: Counter | None = None) -> list[tuple[int, SceneQA]]:
+        cands = per_split.get(split, {}).get(f, [])
+        share = target if split == "train" else round(target * cfg.test_episode_fraction
+                                                     / (1 - cfg.test_episode_fraction))
+        subs = sorted({qa.sub for _, qa in cands})
+        parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
+        slack = cfg.train_majority_slack if split == "train" else TEST_MAJORITY_SLACK
+        budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs),
+                                slack) for sub in subs}
+        answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
+        if len(subs) > 1 and not set.intersection(*answer_sets):
+            # Kinds with answers of their own (none since protocol version 2, whose distance
+            # kinds share their bins): as many of each, so that the family is as even as
+            # each kind.
+            budgets = dict.fromkeys(subs, min(budgets.values()))
+        kept = []
+        for sub in subs:
+            answers = [qa.answer for _, qa in parts[sub]]
+            for i in balanced_take(answers, budgets[sub], rng, prior):
+                kept.append(parts[sub][i])
+        return kept
+
+    def record(split: str, f: str, kept: list[tuple[int, SceneQA]],
+               extra: list[SceneQA] = ()) -> None:
+        for j, qa in kept:
+            keep.setdefault(j, []).append(qa)
+        qas = [qa for _, qa in kept] + list(extra)
+        families_card[split][f] = entropy_and_majority([qa.answer for qa in qas])
+        if qas:
+            families_card[split][f]["question_only_ceiling"] = question_only_ceiling(qas)
+
+    # The training split's cause family comes last, after the counterfactual frames: their
+    # cause questions are part of it, and most of them answer "nothing" (the cause removed,
+    # most often nothing else holds the car back), so the family is balanced with them
+    # counted in. Balanced before them, it was 39% "nothing" (runs/scene-ds8). Last with or
+    # without them, so that the rest of the dataset is drawn alike either way.
     for split in ("train", "test"):
         families_card[split] = {}
         for f in FAMILIES:
-            cands = per_split.get(split, {}).get(f, [])
-            share = target if split == "train" else round(target * cfg.test_episode_fraction
-                                                         / (1 - cfg.test_episode_fraction))
-            subs = sorted({qa.sub for _, qa in cands})
-            parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
-            slack = cfg.train_majority_slack if split == "train" else TEST_MAJORITY_SLACK
-            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs),
-                                    slack) for sub in subs}
-            answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
-            if len(subs) > 1 and not set.intersection(*answer_sets):
-                # Kinds with answers of their own (none since protocol version 2, whose
-                # distance kinds share their bins): as many of each, so that the family is
-                # as even as each kind.
-                budgets = dict.fromkeys(subs, min(budgets.values()))
-            kept = []
-            for sub in subs:
-                answers = [qa.answer for _, qa in parts[sub]]
-                for i in balanced_take(answers, budgets[sub], rng):
-                    kept.append(parts[sub][i])
-            for j, qa in kept:
-                keep.setdefault(j, []).append(qa)
-            families_card[split][f] = entropy_and_majority([qa.answer for _, qa in kept])
-            if kept:
-                families_card[split][f]["question_only_ceiling"] = question_only_ceiling(
-                    [qa for _, qa in kept])
+            if (split, f) != ("train", "cause"):
+                record(split, f, take(split, f))
     cf_frames = []
     if cfg.counterfactual > 0:
         from whydrive.dataset import scene_counterfactual as scf
 
         back = {src["index"]: prev_offset_frames(src["fps"], cfg.prev_offset_s)
                 for src in sources}
+        # Drawn from the frames the other families keep (nearly every frame drawn), so that
+        # each counterfactual frame's original is in the dataset beside it.
         cf_frames = scf.draw(chosen[chosen.index.isin(keep)], cfg.counterfactual,
                              {src["index"]: src for src in sources}, Path(out), back, rng,
                              rounds=cfg.counterfactual_rounds, progress=True)
+    from_cf = Counter(CAUSE_ANSWER[cf.cause] for cf in cf_frames)
+    kept = take("train", "cause", from_cf)
+    for j, _ in kept:
+        keep.setdefault(j, [])
+    # The keys the counterfactual samples will get (after the training frames), so that the
+    # card's question-only ceiling reads the very questions they are asked.
+    first_key = sum(1 for j, r in enumerate(chosen.itertuples())
+                    if r.split == "train" and j in keep)
+    record("train", "cause", kept, [_counterfactual_qa(cf, first_key + i, actors_of, empty)
+                                    for i, cf in enumerate(cf_frames)])
+    if cf_frames:
+        families_card["train"]["cause"]["counterfactual_questions"] = len(cf_frames)
+    families_card["train"] = {f: families_card["train"][f] for f in FAMILIES
+                              if f in families_card["train"]}
     samples = []
     key = 0
     splits = [("train", False), ("test", False)] + ([("test_paraphrase", True)]
@@ -255,6 +325,15 @@ def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFr
     from whydrive.dataset.layout import Sample
 
     r = cf.row
+    return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,
+                   root / cf.prev_image, cf.prev_image),
+            [_counterfactual_qa(cf, key, actors_of, empty)])
+
+
+def _counterfactual_qa(cf, key: int, actors_of: dict, empty: pd.DataFrame) -> SceneQA:
+    """The counterfactual frame's cause question, answered with the cause left once the
+    recorded one is removed, with the box of what it names."""
+    r = cf.row
     aid = cf.actor_id if cf.cause in ("lead_car", "pedestrian", "parked_car") else -1
     box = None
     if aid >= 0:
@@ -269,7 +348,5 @@ def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFr
         # a red-light answer points at the head wherever the frame shows it whole.
         view = light_view(r)
         box = view["box"] if view is not None else None
-    qa = SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
-                 box, sub="cause")
-    return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,
-                   root / cf.prev_image, cf.prev_image), [qa])
+    return SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
+                   box, sub="cause")

@@ -277,6 +277,24 @@ def vqa_refusal(model: Path = typer.Option(..., "--model", help="checkpoint dire
         _fail(str(e))
 
 
+@vqa_app.command("answer-types")
+def vqa_answer_types(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
+                     data: Path = typer.Option(None, "--data", show_default="the dataset it "
+                                               "was trained on", help="its scene dataset")
+                     ) -> None:
+    """Fit (or re-fit) which answers each family of question takes, from a scene model's
+    training questions (`whydrive.vqa.answer_types`), keeping its weights: a model trained
+    before answer types existed gains them. Prints the old and new calibration."""
+    _vqa_checkpoint(model)
+    _torch_setup()
+    from whydrive.vqa.answer_types import refit_answer_types
+
+    try:
+        typer.echo(json.dumps(refit_answer_types(model, data)))
+    except ValueError as e:
+        _fail(str(e))
+
+
 @vqa_app.command("crossval")
 def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset directory"),
                  model: str = typer.Option("strong", "--model", help="paper or strong"),

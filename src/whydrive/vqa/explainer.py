@@ -14,6 +14,7 @@ import torch
 import xxhash
 
 from whydrive.dataset.build import PREV_OFFSET_S
+from whydrive.vqa.answer_types import AnswerTypes
 from whydrive.vqa.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from whydrive.vqa.data import Vocabulary
 from whydrive.vqa.grounding import Evidence, GridGeometry, decode
@@ -64,6 +65,11 @@ class Explainer:
         self.head = self.model if self.grounding else make_runtime_head(
             self.model, (int(ckpt["image_channels"]), *map(int, ckpt["grid_hw"])), runtime)
         self.refusal = RefusalModel.from_dict(ckpt["refusal"]) if ckpt.get("refusal") \
+            else None
+        # Which answers each family of question takes (`vqa.answer_types`); checkpoints
+        # before it score every answer for every question.
+        self.answer_types = AnswerTypes.from_dict(ckpt["answer_types"]) \
+            if ckpt.get("answer_types") and cfg.use_question and self.sentences is not None \
             else None
         # The questions it was trained on: "scene" (families of questions about traffic)
         # or a maneuver protocol. Checkpoints before the field: a scene one refuses.
@@ -137,6 +143,8 @@ class Explainer:
         else:
             logits = self.head(batch)
         p = torch.softmax(logits / self.temperature, dim=1).numpy()
+        if self.answer_types is not None:
+            p = self.answer_types.apply(p, batch["qvec"])
         if self.refusal is not None:
             p = self.refusal.apply(p, batch["qvec"])
         return p, evidence

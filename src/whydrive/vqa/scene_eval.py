@@ -21,6 +21,7 @@ import torch
 
 from whydrive.config import from_dict
 from whydrive.dataset.scene import CAUSE_ANSWER, FAMILIES, REFUSAL
+from whydrive.vqa.answer_types import AnswerTypes
 from whydrive.vqa.checkpoint import load_checkpoint, model_from_checkpoint
 from whydrive.vqa.data import Item, read_split
 from whydrive.vqa.encoders import load_rgb
@@ -71,6 +72,8 @@ def predict_scene(model, ckpt: dict, data: Path, items: list[Item], progress: bo
     batcher, exs = batcher_for(model, ckpt, data, items, progress)
     refusal = RefusalModel.from_dict(ckpt["refusal"]) if ckpt.get("refusal") and \
         cfg.use_question else None
+    types = AnswerTypes.from_dict(ckpt["answer_types"]) if ckpt.get("answer_types") and \
+        cfg.use_question else None
     geo = geometry_of(ckpt) if cfg.use_image else None
     probs, evidence = [], []
     with torch.no_grad():
@@ -78,6 +81,8 @@ def predict_scene(model, ckpt: dict, data: Path, items: list[Item], progress: bo
             b = batcher(exs[i:i + 256])
             out = model.outputs(b) if geo is not None else {"logits": model(b)}
             p = torch.softmax(out["logits"] / ckpt["temperature"], 1).numpy()
+            if types is not None:
+                p = types.apply(p, b["qvec"])
             if refusal is not None:
                 p = refusal.apply(p, b["qvec"])
             probs.append(p)

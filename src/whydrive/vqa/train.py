@@ -19,6 +19,7 @@ from torch import nn
 from tqdm import tqdm
 
 from whydrive.config import from_dict, to_dict
+from whydrive.vqa.answer_types import training_answer_types
 from whydrive.vqa.checkpoint import (
     CHECKPOINT_FILE,
     CHECKPOINT_FORMAT,
@@ -409,6 +410,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
                if start_scores else {}),
             "dataset": str(data), "prev_offset_s": dataset_prev_offset(data),
             "frame_hw": list(frame_hw), "refusal": training_refusal(items, answers, sentences),
+            "answer_types": training_answer_types(items, answers, sentences),
             "protocol": dataset_info(data).get("protocol"), "world": dataset_world(data),
             "train_items": len(train_items), "val_items": len(val_items)}
     if save:

@@ -117,6 +117,8 @@ def test_refusal_leaves_each_kind_of_question_out_so_new_phrasings_stay_answerab
 
 
 def test_scene_evaluation_reports_families_grounding_and_refusals(scene, scene_model):
+    import pandas as pd
+
     from whydrive.vqa.scene_eval import evaluate_scene
 
     _, ds, _ = scene
@@ -124,8 +126,13 @@ def test_scene_evaluation_reports_families_grounding_and_refusals(scene, scene_m
     items = read_split(ds, "test")
     fams = {it.family for it in items}
     assert set(res["per_family"]) == fams and fams <= set(FAMILIES)
-    for row in res["per_family"].values():
+    for f, row in res["per_family"].items():
         assert 0 <= row["accuracy"] <= 1 and 0 <= row["majority"] <= 1 and "ece" in row
+        # The split's own most common answer: no constant answer scores more there.
+        shares = pd.Series([i.answer for i in items if i.family == f]).value_counts(
+            normalize=True)
+        assert row["split_majority"] == pytest.approx(shares.iloc[0])
+        assert row["majority"] <= row["split_majority"] + 1e-12
     assert sum(r["n"] for r in res["per_family"].values()) == len(items)
     g = res["grounding"]
     assert g["questions"] == sum(it.box is not None for it in items) > 0

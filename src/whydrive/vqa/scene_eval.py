@@ -2,7 +2,10 @@
 
 NuScenes-QA's layout: one row per question family, the model beside the baselines that
 show where its answers come from (question-only and image-only models trained the same
-way; the family's majority answer in the training split). Besides accuracy: the confusion
+way; the family's majority answer in the training split, and beside it the share of the
+split's own most common answer, the most a constant answer could score there: a training
+split balanced differently from the test split, as its counterfactual frames make it,
+lets a question-only model beat the first but never the second). Besides accuracy: the confusion
 of causes (the `cause` family: logged cause against the cause the answer names), grounding
 (the pointing game and box IoU on questions about an object, `vqa.grounding`), refusals
 (unanswerable questions refused, answerable ones refused wrongly) and calibration (ECE)
@@ -200,6 +203,8 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
         fam_items = [i for i in items if i.family == f]
         row["majority"] = (sum(i.answer == top[0][0] for i in fam_items) / len(fam_items)
                            if top else 0.0)
+        row["split_majority"] = (Counter(i.answer for i in fam_items).most_common(1)[0][1]
+                                 / len(fam_items))
     if baselines:
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
@@ -212,8 +217,9 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
             res["baselines"][which] = bres["accuracy"]
             for f, row in res["per_family"].items():
                 row[which] = bres["per_family"][f]["accuracy"]
-        res["baselines"]["majority"] = float(np.mean([
-            res["per_family"][it.family]["majority"] for it in items]))
+        for key in ("majority", "split_majority"):
+            res["baselines"][key] = float(np.mean([
+                res["per_family"][it.family][key] for it in items]))
     if out is not None:
         write_scene_report(Path(out), res, items, probs, ckpt["answers"], evidence, data)
     return res
@@ -247,7 +253,8 @@ def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarra
     fig, ax = plt.subplots(figsize=(7, 3.2))
     x = np.arange(len(fams))
     cols = [("accuracy", "model")] + [(k, k.replace("_", " ")) for k in
-                                     ("question_only", "image_only", "majority")
+                                     ("question_only", "image_only", "majority",
+                                      "split_majority")
                                      if k in res["per_family"][fams[0]]]
     for n, (key, label) in enumerate(cols):
         ax.bar(x + n * 0.8 / len(cols), [res["per_family"][f][key] for f in fams],
@@ -295,9 +302,8 @@ def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarra
             f"{r[c[0]]:.3f}" for c in cols[1:]) + f" | {r['ece']:.3f} |")
     if "baselines" in res:
         b = res["baselines"]
-        lines.append(f"| **all** | {res['n']} | **{res['accuracy']:.3f}** | "
-                     f"{b['question_only']:.3f} | {b['image_only']:.3f} | "
-                     f"{b['majority']:.3f} | {res['ece']:.3f} |")
+        lines.append(f"| **all** | {res['n']} | **{res['accuracy']:.3f}** | " + " | ".join(
+            f"{b[c[0]]:.3f}" for c in cols[1:]) + f" | {res['ece']:.3f} |")
     rf = res["refusal"]
     lines += ["", "## Refusals", "",
               f"Unanswerable questions refused: {rf['unanswerable_refused']:.3f} "

@@ -168,3 +168,19 @@ def _forensic_key_outside_home(tmp_path_factory) -> Iterator[None]:
         os.environ.pop("WHYDRIVE_FORENSIC_KEY", None)
     else:
         os.environ["WHYDRIVE_FORENSIC_KEY"] = before
+
+
+@pytest.fixture(scope="session")
+def scene_model(scene, tmp_path_factory):
+    """A grounding strong model (the scene defaults, on a small input) trained on the
+    scene dataset's train split. Read-only."""
+    from whydrive.vqa.recipes import config_for, train_config_for
+    from whydrive.vqa.train import train_vqa
+
+    _, ds, _ = scene
+    out = tmp_path_factory.mktemp("scene-model") / "m"
+    with one_torch_thread():
+        train_vqa(ds, out, config_for("strong", ds, input_hw=(128, 224)),
+                  train_config_for("strong", ds, epochs=12, patience=12, lr=2e-3,
+                                   batch_size=32), progress=False)
+    return out

@@ -3,12 +3,16 @@ the image decides among them."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from whydrive.dataset.scene import REFUSAL, T, template_key
 from whydrive.vqa.answer_types import AnswerTypes, fit_answer_types
-from whydrive.vqa.encoders import SentenceEmbeddings
+from whydrive.vqa.data import read_split
+from whydrive.vqa.encoders import SentenceEmbeddings, load_rgb
 
 ANSWERS = ["Yes.", "No.", "Because the traffic light is red.", "Because nothing is in its way.",
            "The car is standing still on a straight road.", "The car is stopping on a straight "
@@ -82,3 +86,37 @@ def test_answer_types_refuse_bad_training_data(emb):
     with pytest.raises(ValueError, match="in families 'exist' and 'cause'"):
         fit_answer_types(["Is there a car ahead?"] * 2, ["exist_car"] * 2, ["exist", "cause"],
                          ["Yes.", ANSWERS[2]], embed, ANSWERS)
+
+
+def test_a_trained_scene_model_has_answer_types_and_refits_them(scene, scene_model, tmp_path):
+    import shutil
+
+    import torch
+
+    from whydrive.cli import app
+    from whydrive.vqa.checkpoint import load_checkpoint
+    from whydrive.vqa.explainer import Explainer
+
+    _, ds, _ = scene
+    _, ckpt = load_checkpoint(scene_model)
+    assert ckpt["answer_types"]["n_answers"] == len(ckpt["answers"])
+    ex = Explainer(scene_model)
+    assert ex.answer_types is not None
+    it = next(i for i in read_split(ds, "test") if i.family == "exist")
+    frame, prev = load_rgb(ds / it.image), load_rgb(ds / it.prev_image)
+    p, _ = ex.answer([frame], ["Is a person on the road ahead?"], [prev])  # held out
+    assert ex.answers[int(p[0].argmax())] in ("Yes.", "No.")
+    # As a model trained before answer types: `vqa answer-types` gives them back, the same.
+    shutil.copytree(scene_model, tmp_path / "m")
+    torch.save({k: v for k, v in ckpt.items() if k != "answer_types"},
+               tmp_path / "m" / "model.pt")
+    assert Explainer(tmp_path / "m").answer_types is None
+    r = CliRunner().invoke(app, ["vqa", "answer-types", "--model", str(tmp_path / "m"),
+                                 "--data", str(ds)])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    _, after = load_checkpoint(tmp_path / "m")
+    assert res["old"] is None and res["new"] == after["answer_types"]["calibration"]
+    assert after["answer_types"]["allowed"] == ckpt["answer_types"]["allowed"]
+    assert res["new"]["tau"] == pytest.approx(ckpt["answer_types"]["tau"])
+    assert all(torch.equal(after["state_dict"][k], v) for k, v in ckpt["state_dict"].items())

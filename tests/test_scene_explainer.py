@@ -20,22 +20,6 @@ from whydrive.vqa.grounding import GridGeometry, cell_targets, decode, iou, poin
 from whydrive.vqa.refusal import fit_refusal
 
 
-@pytest.fixture(scope="module")
-def scene_model(scene, tmp_path_factory):
-    """A grounding strong model (the scene defaults, on a small input) trained on the
-    scene dataset's train split."""
-    from whydrive.vqa.recipes import config_for, train_config_for
-    from whydrive.vqa.train import train_vqa
-
-    _, ds, _ = scene
-    out = tmp_path_factory.mktemp("scene-model") / "m"
-    with one_torch_thread():
-        train_vqa(ds, out, config_for("strong", ds, input_hw=(128, 224)),
-                  train_config_for("strong", ds, epochs=12, patience=12, lr=2e-3,
-                                   batch_size=32), progress=False)
-    return out
-
-
 def test_grid_geometry_targets_and_decoding_round_trip():
     geo = GridGeometry((480, 640), 0.2, (8, 14))
     box = (300.0, 250.0, 340.0, 290.0)
@@ -233,40 +217,6 @@ def test_vqa_refusal_refits_only_the_refusal(scene, scene_model, tmp_path):
     kinds = {template_key(i.question) for i in items}
     assert "" not in kinds and len(kinds) > 5
     assert RefusalModel.from_dict(after["refusal"]).s0 == pytest.approx(res["new"]["threshold"])
-
-
-def test_a_trained_scene_model_has_answer_types_and_refits_them(scene, scene_model, tmp_path):
-    import shutil
-
-    import torch
-
-    from whydrive.cli import app
-    from whydrive.vqa.checkpoint import load_checkpoint
-    from whydrive.vqa.explainer import Explainer
-
-    _, ds, _ = scene
-    _, ckpt = load_checkpoint(scene_model)
-    assert ckpt["answer_types"]["n_answers"] == len(ckpt["answers"])
-    ex = Explainer(scene_model)
-    assert ex.answer_types is not None
-    it = next(i for i in read_split(ds, "test") if i.family == "exist")
-    frame, prev = load_rgb(ds / it.image), load_rgb(ds / it.prev_image)
-    p, _ = ex.answer([frame], ["Is a person on the road ahead?"], [prev])  # held out
-    assert ex.answers[int(p[0].argmax())] in ("Yes.", "No.")
-    # As a model trained before answer types: `vqa answer-types` gives them back, the same.
-    shutil.copytree(scene_model, tmp_path / "m")
-    torch.save({k: v for k, v in ckpt.items() if k != "answer_types"},
-               tmp_path / "m" / "model.pt")
-    assert Explainer(tmp_path / "m").answer_types is None
-    r = CliRunner().invoke(app, ["vqa", "answer-types", "--model", str(tmp_path / "m"),
-                                 "--data", str(ds)])
-    assert r.exit_code == 0, r.output
-    res = json.loads(r.stdout.strip().splitlines()[-1])
-    _, after = load_checkpoint(tmp_path / "m")
-    assert res["old"] is None and res["new"] == after["answer_types"]["calibration"]
-    assert after["answer_types"]["allowed"] == ckpt["answer_types"]["allowed"]
-    assert res["new"]["tau"] == pytest.approx(ckpt["answer_types"]["tau"])
-    assert all(torch.equal(after["state_dict"][k], v) for k, v in ckpt["state_dict"].items())
 
 
 def test_a_refusal_is_no_change_of_explanation():

@@ -267,14 +267,9 @@ def vqa_refusal(model: Path = typer.Option(..., "--model", help="checkpoint dire
                                           "trained on", help="its scene dataset")) -> None:
     """Re-fit a scene model's far-question refusal from its training questions (after a
     change to the calibration), keeping its weights; prints the old and new calibration."""
-    _vqa_checkpoint(model)
-    _torch_setup()
     from whydrive.vqa.refusal import refit_refusal
 
-    try:
-        typer.echo(json.dumps(refit_refusal(model, data)))
-    except ValueError as e:
-        _fail(str(e))
+    _print_refit(refit_refusal, model, data)
 
 
 @vqa_app.command("answer-types")
@@ -285,12 +280,18 @@ def vqa_answer_types(model: Path = typer.Option(..., "--model", help="checkpoint
     """Fit (or re-fit) which answers each family of question takes, from a scene model's
     training questions (`whydrive.vqa.answer_types`), keeping its weights: a model trained
     before answer types existed gains them. Prints the old and new calibration."""
-    _vqa_checkpoint(model)
-    _torch_setup()
     from whydrive.vqa.answer_types import refit_answer_types
 
+    _print_refit(refit_answer_types, model, data)
+
+
+def _print_refit(refit, model: Path, data: Path | None) -> None:
+    """Run a re-fit of a checkpoint's question-side part and print its old and new
+    calibration (`vqa refusal`, `vqa answer-types`)."""
+    _vqa_checkpoint(model)
+    _torch_setup()
     try:
-        typer.echo(json.dumps(refit_answer_types(model, data)))
+        typer.echo(json.dumps(refit(model, data)))
     except ValueError as e:
         _fail(str(e))
 

@@ -34,7 +34,6 @@ action questions as the cause ones), so the weights stay soft.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -176,36 +175,10 @@ def refit_answer_types(model_dir: str | Path, data: str | Path | None = None) ->
     (`data`, default the dataset it was trained on), keeping everything else: a model
     trained before answer types existed gains them without retraining. Rewrites the
     checkpoint in place; returns the old and new calibration."""
-    from whydrive.config import from_dict
-    from whydrive.vqa.checkpoint import CHECKPOINT_FILE, load_checkpoint
-    from whydrive.vqa.data import read_split
-    from whydrive.vqa.encoders import SentenceEmbeddings
-    from whydrive.vqa.models import ModelConfig
-    from whydrive.vqa.recipes import TrainConfig
+    from whydrive.vqa.refusal import refit_from_training_questions
 
-    _, ckpt = load_checkpoint(model_dir)
-    file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
-    kind = from_dict(ModelConfig, ckpt["model_config"]).kind
-    if kind != "strong":
-        raise ValueError(f"{file}: model_config.kind is {kind!r}; expected a strong model "
-                         f"(answer types compare the question's sentence embedding)")
-    for field in ("train_config", "dataset"):
-        if not ckpt.get(field):
-            raise ValueError(f"{file}: field {field!r} is missing; expected a checkpoint "
-                             f"written by `whydrive vqa train`")
-    data = Path(data or ckpt["dataset"])
-    tcfg = from_dict(TrainConfig, ckpt["train_config"])
-    try:
-        items = read_split(data, tcfg.split)
-    except ValueError as e:
-        raise ValueError(f"{e}; expected the scene dataset {file} was trained on") from None
-    new = training_answer_types(items, ckpt["answers"], SentenceEmbeddings())
-    if new is None:
-        raise ValueError(f"{data}: split {tcfg.split!r} has no scene families; expected the "
-                         f"scene dataset {file} was trained on")
-    old = (ckpt.get("answer_types") or {}).get("calibration")
-    ckpt["answer_types"] = new
-    tmp = file.with_name(file.name + ".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, file)
-    return {"old": old, "new": new["calibration"]}
+    return refit_from_training_questions(model_dir, data, "answer_types",
+                                         training_answer_types,
+                                         "answer types compare the question's sentence "
+                                         "embedding",
+                                         "has no scene families")

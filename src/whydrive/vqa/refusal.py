@@ -148,15 +148,29 @@ def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict
     (`data`, default the dataset it was trained on), keeping everything else: after a change
     to the calibration, without retraining. Rewrites the checkpoint in place; returns the
     old and new calibration."""
+    return refit_from_training_questions(
+        model_dir, data, "refusal", training_refusal,
+        "the refusal compares the question's sentence embedding",
+        "has no scene family or no unanswerable question")
+
+
+def refit_from_training_questions(model_dir: str | Path, data: str | Path | None, field: str,
+                                  fit, why: str, empty: str) -> dict:
+    """Re-fit one question-side part of a trained strong model, checkpoint field `field`,
+    with `fit(items, answers, sentences) -> dict | None` on its training split (`data`,
+    default the dataset it was trained on), keeping everything else; the refusal and the
+    answer types (`vqa.answer_types`) both re-fit this way. Rewrites the checkpoint in
+    place; returns the old and new calibration. `why` (a strong model is needed) and `empty`
+    (what the split lacks when `fit` gives None) word the errors."""
     _, ckpt = load_checkpoint(model_dir)
     file = Path(model_dir) / CHECKPOINT_FILE if Path(model_dir).is_dir() else Path(model_dir)
     kind = from_dict(ModelConfig, ckpt["model_config"]).kind
     if kind != "strong":
         raise ValueError(f"{file}: model_config.kind is {kind!r}; expected a strong model "
-                         f"(the refusal compares the question's sentence embedding)")
-    for field in ("train_config", "dataset"):
-        if not ckpt.get(field):
-            raise ValueError(f"{file}: field {field!r} is missing; expected a checkpoint "
+                         f"({why})")
+    for name in ("train_config", "dataset"):
+        if not ckpt.get(name):
+            raise ValueError(f"{file}: field {name!r} is missing; expected a checkpoint "
                              f"written by `whydrive vqa train`")
     data = Path(data or ckpt["dataset"])
     tcfg = from_dict(TrainConfig, ckpt["train_config"])
@@ -164,13 +178,12 @@ def refit_refusal(model_dir: str | Path, data: str | Path | None = None) -> dict
         items = read_split(data, tcfg.split)
     except ValueError as e:
         raise ValueError(f"{e}; expected the scene dataset {file} was trained on") from None
-    new = training_refusal(items, ckpt["answers"], SentenceEmbeddings())
+    new = fit(items, ckpt["answers"], SentenceEmbeddings())
     if new is None:
-        raise ValueError(f"{data}: split {tcfg.split!r} has no scene family or no "
-                         f"unanswerable question; expected the scene dataset {file} was "
-                         f"trained on")
-    old = (ckpt.get("refusal") or {}).get("calibration")
-    ckpt["refusal"] = new
+        raise ValueError(f"{data}: split {tcfg.split!r} {empty}; expected the scene dataset "
+                         f"{file} was trained on")
+    old = (ckpt.get(field) or {}).get("calibration")
+    ckpt[field] = new
     tmp = file.with_name(file.name + ".tmp")
     torch.save(ckpt, tmp)
     os.replace(tmp, file)

@@ -331,3 +331,19 @@ def test_traffic_of_names_a_preset_and_adds_far_heads_only_to_lights():
     assert far.far_signals and far == dataclasses.replace(PRESETS["busy"], far_signals=True)
     with pytest.raises(ValueError, match="far_signals is set with traffic none"):
         traffic_of("none", far_signals=True)
+
+
+def test_traffic_of_changes_a_presets_walker_counts_and_nothing_else():
+    from whydrive.world.traffic import PRESETS, traffic_of
+
+    assert traffic_of("busy", pedestrians=None, jaywalkers=None) == "busy"
+    more = traffic_of("busy", jaywalkers=30)
+    assert more == dataclasses.replace(PRESETS["busy"], jaywalkers=30)
+    both = traffic_of("light", far_signals=True, pedestrians=0)
+    assert both == dataclasses.replace(PRESETS["light"], far_signals=True, pedestrians=0)
+    with pytest.raises(ValueError, match="jaywalkers is set with traffic none"):
+        traffic_of("none", jaywalkers=3)
+    with pytest.raises(ValueError, match="TrafficConfig.jaywalkers is -1"):
+        traffic_of("busy", jaywalkers=-1)
+    with pytest.raises(ValueError, match="traffic count 'bikes' is unknown"):
+        traffic_of("busy", bikes=2)

@@ -188,3 +188,34 @@ def test_a_traffic_drive_draws_far_side_heads_unless_told_not_to(tmp_path):
     assert res.returncode != 0 and "holds a different drive" in res.stderr
     assert DriveLog(out).info["config"]["far_signals"] is True
     assert len(DriveLog(out).episodes) == 1
+
+
+def test_walker_counts_change_the_drives_traffic_and_old_drives_still_match(tmp_path):
+    from whydrive.drivelog.record import _env_config, _info, check_drive_config
+    from whydrive.world.town import Town
+    from whydrive.world.traffic import Traffic
+
+    preset = DriveConfig(town="town01", driver="expert", traffic="busy", far_signals=True)
+    # Left at the preset's, the counts are not in the info: a drive recorded before they
+    # existed has the same info and resumes.
+    assert "jaywalkers" not in _info(preset)["config"]
+    assert "pedestrians" not in _info(preset)["config"]
+    cfg = DriveConfig(town="town01", driver="expert", traffic="busy", far_signals=True,
+                      jaywalkers=12)
+    assert _info(cfg)["config"]["jaywalkers"] == 12
+    traffic = _env_config(cfg).traffic
+    assert traffic.jaywalkers == 12 and traffic.far_signals and traffic.cars == 24
+    with Traffic.create(Town.named("town01"), traffic, seed=5) as tr:
+        assert len(tr._jay) == 12
+    with pytest.raises(ValueError, match="jaywalkers is -2, expected an integer of 0 or more"):
+        check_drive_config(DriveConfig(driver="expert", traffic="busy", jaywalkers=-2))
+    with pytest.raises(ValueError, match="jaywalkers is set with traffic none"):
+        check_drive_config(DriveConfig(driver="expert", jaywalkers=2))
+
+
+def test_drive_refuses_walker_counts_without_traffic(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "whydrive.cli", "drive", "--driver", "expert",
+                          "--routes", "1", "--jaywalkers", "5", "--out", str(tmp_path / "d")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0 and "--jaywalkers with --traffic none" in res.stderr
+    assert not (tmp_path / "d").exists()

@@ -56,7 +56,13 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                                                   show_default="on in traffic",
                                                   help="in traffic: each light also has a "
                                                        "head across the junction, seen "
-                                                       "from the stop line")
+                                                       "from the stop line"),
+          pedestrians: int = typer.Option(None, "--pedestrians", show_default="the preset's",
+                                          help="in traffic: how many walk (SUMO's)"),
+          jaywalkers: int = typer.Option(None, "--jaywalkers", show_default="the preset's",
+                                         help="in traffic: how many walkers also cross "
+                                              "mid-block (more of them: more pedestrian "
+                                              "causes to learn from)")
           ) -> None:
     """Record drives: the camera's frames (an H.264 video per episode, or JPEG files), every
     step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
@@ -89,6 +95,12 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if far_signals and traffic == "none":
         _fail("--far-signals with --traffic none; expected --traffic light or busy (the far "
               "heads are the traffic lights')")
+    for flag, count in (("--pedestrians", pedestrians), ("--jaywalkers", jaywalkers)):
+        if count is not None:
+            if traffic == "none":
+                _fail(f"{flag} with --traffic none; expected --traffic light or busy (it "
+                      f"changes the preset's count)")
+            _at_least(flag, count, 0)
     if far_signals is None:
         # On by default in traffic: a car stopped at its line has the near-side head above
         # its view, so without the far one 7% of red-light cause frames show their light
@@ -117,7 +129,8 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
                       appearance=appearance, frames=frames, fps=fps, route_max_m=route_max_m,
-                      traffic=traffic, far_signals=far_signals)
+                      traffic=traffic, far_signals=far_signals,
+                      pedestrians=pedestrians, jaywalkers=jaywalkers)
     try:
         result = record_drives(cfg, out, workers=workers, ray=ray)
     except ValueError as e:

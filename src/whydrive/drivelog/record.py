@@ -74,6 +74,12 @@ class DriveConfig:
     far_signals: bool = False
     """In traffic: each light also has a head across the junction (`TrafficConfig.
     far_signals`), which the camera sees from the stop line."""
+    pedestrians: int | None = None
+    """In traffic: SUMO's walkers, in place of the preset's count (None keeps it)."""
+    jaywalkers: int | None = None
+    """In traffic: walkers who also cross mid-block, in place of the preset's count (None
+    keeps it). Pedestrian causes are rare in a preset's drives (0.7% of busy town01's
+    frames), so drives recorded to teach them raise this."""
 
     def episode_seed(self, k: int) -> int:
         return self.seed * 1_000_003 + k
@@ -104,7 +110,9 @@ def _env_config(cfg: DriveConfig) -> EnvConfig:
     from whydrive.world.traffic import traffic_of
 
     return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
-                     traffic=traffic_of(cfg.traffic, cfg.far_signals))
+                     traffic=traffic_of(cfg.traffic, cfg.far_signals,
+                                        pedestrians=cfg.pedestrians,
+                                        jaywalkers=cfg.jaywalkers))
 
 
 def _make_policy(cfg: DriveConfig):
@@ -159,7 +167,11 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
     from whydrive.world.town import Town
     from whydrive.world.traffic import traffic_of
 
-    traffic_of(cfg.traffic, cfg.far_signals)
+    for name in ("pedestrians", "jaywalkers"):
+        if getattr(cfg, name) is not None:
+            positive_int(name, getattr(cfg, name), low=0)
+    traffic_of(cfg.traffic, cfg.far_signals, pedestrians=cfg.pedestrians,
+               jaywalkers=cfg.jaywalkers)
 
     Town.named(cfg.town)
     if cfg.driver == "agent":
@@ -453,7 +465,10 @@ def _record_on_ray(cfg: DriveConfig, out: Path, todo: list[int], address: str,
 def _info(cfg: DriveConfig) -> dict:
     # The route count is left out: episode k depends only on the seed and k, so a drive
     # can be extended with more routes later.
-    config = {k: v for k, v in to_dict(cfg).items() if k != "routes"}
+    # Count overrides left at the preset's are left out too, so that drives recorded before
+    # they existed resume (the writer compares the info exactly).
+    config = {k: v for k, v in to_dict(cfg).items()
+              if k != "routes" and not (k in ("pedestrians", "jaywalkers") and v is None)}
     info = {"town": cfg.town, "seed": cfg.seed, "driver": cfg.driver, "model": cfg.model,
             "fps": cfg.fps, "config": config,
             "env_config": to_dict(_env_config(cfg))}

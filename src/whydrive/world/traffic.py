@@ -202,15 +202,24 @@ PRESETS: dict[str, TrafficConfig] = {
 }
 
 
-def traffic_of(preset: str, far_signals: bool = False) -> str | TrafficConfig:
-    """What `EnvConfig.traffic` takes for a preset, with far-side heads or without: the name
-    itself without them, so that configs saved before far heads existed read the same."""
-    if not far_signals:
+def traffic_of(preset: str, far_signals: bool = False,
+               **counts: int | None) -> str | TrafficConfig:
+    """What `EnvConfig.traffic` takes for a preset, with far-side heads or without and with
+    some of its counts changed (`counts`, e.g. `jaywalkers=30`; None keeps the preset's): the
+    name itself when nothing is changed, so that configs saved before far heads or count
+    overrides existed read the same."""
+    counts = {k: v for k, v in counts.items() if v is not None}
+    if not far_signals and not counts:
         return preset
     if preset == "none":
-        raise ValueError("far_signals is set with traffic none; expected traffic light or busy "
-                         "(the far heads are the traffic lights')")
-    return replace(TrafficConfig.preset(preset), far_signals=True)
+        what = "far_signals" if far_signals else ", ".join(sorted(counts))
+        raise ValueError(f"{what} is set with traffic none; expected traffic light or busy "
+                         f"(the counts and far heads change a preset with traffic)")
+    for name in counts:
+        if name not in ("cars", "parked_cars", "pedestrians", "jaywalkers"):
+            raise ValueError(f"traffic count {name!r} is unknown: expected cars, parked_cars, "
+                             f"pedestrians or jaywalkers")
+    return replace(TrafficConfig.preset(preset), far_signals=far_signals, **counts)
 
 
 def _actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: bool

@@ -9,7 +9,17 @@ line. Heavy stages are imported inside their commands, so `whydrive --help` stay
 """
 
 # Each command module registers its commands on `app` as it is imported.
-from whydrive.cli import bench, demo, drivers, drives, serve, town, vqa  # noqa: F401
+from whydrive.cli import (  # noqa: F401
+    bench,
+    demo,
+    drivers,
+    drives,
+    serve,
+    town,
+    vqa,
+    vqa_ask,
+    vqa_evaluate,
+)
 from whydrive.cli.app import app
 
 __all__ = ["app"]

@@ -203,3 +203,10 @@ def _image(path: Path, where: str = "") -> Any:
         return load_rgb(path)
     except ValueError as e:
         _fail(f"{where}: {e}" if where else str(e))
+
+
+def _torch_setup() -> None:
+    # Denormal floats slow CPU inference many times over in attention's small weights.
+    import torch
+
+    torch.set_flush_denormal(True)

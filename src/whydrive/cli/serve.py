@@ -16,10 +16,10 @@ from whydrive.cli.checks import (
     _fail,
     _out_file,
     _removed_on_failure,
+    _torch_setup,
     _vqa_dir,
     _within,
 )
-from whydrive.cli.vqa import _torch_setup
 
 KEY_DEFAULT_HELP = "$WHYDRIVE_FORENSIC_KEY, else ~/.config/whydrive/forensic_ed25519.key"
 

@@ -1,4 +1,5 @@
-"""`whydrive vqa`: train, evaluate, crossval, faithfulness, ask."""
+"""`whydrive vqa train` and `vqa crossval`: the commands that train models (the evaluating
+ones are in `vqa_evaluate`, `vqa ask` in `vqa_ask`)."""
 
 from __future__ import annotations
 
@@ -12,25 +13,15 @@ from whydrive.cli.app import vqa_app
 from whydrive.cli.checks import (
     _at_least,
     _choice,
-    _drive_log,
-    _explainer,
     _fail,
-    _image,
     _out_dir,
     _removed_on_failure,
     _seed,
     _split_rows,
+    _torch_setup,
     _vqa_checkpoint,
-    _vqa_dir,
     _within,
 )
-
-
-def _torch_setup() -> None:
-    import torch
-
-    torch.set_flush_denormal(True)
-
 
 MODEL_KINDS = ("paper", "strong")
 IMAGE_ENCODERS = ("efficientnet-lite2", "efficientnet-lite0", "efficientnet-lite2+s16",
@@ -208,94 +199,6 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                            "temperature": ckpt["temperature"]}))
 
 
-@vqa_app.command("evaluate")
-def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
-                 data: Path = typer.Option(..., "--data"),
-                 split: str = typer.Option("test", "--split"),
-                 out: Path = typer.Option(None, "--out", help="report directory"),
-                 baselines: bool = typer.Option(True, "--baselines/--no-baselines"),
-                 train_data: Path = typer.Option(
-                     None, "--train-data", show_default="the dataset the model names",
-                     help="the model's training data (for the baselines, and a scene "
-                     "dataset's majority answers), where it is elsewhere or was rebuilt"),
-                 as_json: bool = typer.Option(False, "--json")) -> None:
-    """Accuracy, per category (Table III), confusion, CI, ECE and baselines; a report."""
-    _split_rows(data, split)
-    if out is not None:
-        _out_dir("--out", out)
-    ckpt = _vqa_checkpoint(model)
-    from whydrive.dataset.layout import read_split_rows
-    from whydrive.vqa.scene_eval import is_scene_dataset
-
-    scene = is_scene_dataset(data)
-    if baselines or scene:
-        # The baselines are trained on the model's own training split, and a scene
-        # dataset's majority answers are its training split's: check it now, not after the
-        # model has been scored.
-        train_split = (ckpt.get("train_config") or {}).get("split", "train")
-        tdata = train_data or Path(str(ckpt.get("dataset")))
-        try:
-            read_split_rows(tdata, train_split)
-        except ValueError as e:
-            named = "--train-data" if train_data else "the training data it names"
-            skip = "" if scene else "; give --no-baselines to skip them"
-            _fail(f"{model}: its {'baselines and ' if baselines else ''}majority answers need "
-                  f"{named}, and {e}; give --train-data with its training split (a rebuild "
-                  f"of the same dataset){skip}")
-    _torch_setup()
-    from whydrive.vqa.evaluate import evaluate_vqa
-    from whydrive.vqa.scene_eval import evaluate_scene
-
-    with _removed_on_failure(out):
-        try:
-            res = (evaluate_scene if scene else evaluate_vqa)(
-                model, data, split, out, baselines=baselines, train_data=train_data,
-                progress=not as_json)
-        except ValueError as e:
-            _fail(str(e))
-    keys = ("n", "accuracy", "per_category", "confusion", "ci95", "ece", "baselines",
-            "false_premise_corrected", "true_premise_answered")
-    if scene:
-        keys = ("n", "accuracy", "ci95", "ece", "per_family", "baselines", "cause_confusion",
-                "grounding", "refusal", "per_town")
-    typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
-
-
-@vqa_app.command("refusal")
-def vqa_refusal(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
-                data: Path = typer.Option(None, "--data", show_default="the dataset it was "
-                                          "trained on", help="its scene dataset")) -> None:
-    """Re-fit a scene model's far-question refusal from its training questions (after a
-    change to the calibration), keeping its weights; prints the old and new calibration."""
-    from whydrive.vqa.refusal import refit_refusal
-
-    _print_refit(refit_refusal, model, data)
-
-
-@vqa_app.command("answer-types")
-def vqa_answer_types(model: Path = typer.Option(..., "--model", help="checkpoint directory"),
-                     data: Path = typer.Option(None, "--data", show_default="the dataset it "
-                                               "was trained on", help="its scene dataset")
-                     ) -> None:
-    """Fit (or re-fit) which answers each family of question takes, from a scene model's
-    training questions (`whydrive.vqa.answer_types`), keeping its weights: a model trained
-    before answer types existed gains them. Prints the old and new calibration."""
-    from whydrive.vqa.answer_types import refit_answer_types
-
-    _print_refit(refit_answer_types, model, data)
-
-
-def _print_refit(refit, model: Path, data: Path | None) -> None:
-    """Run a re-fit of a checkpoint's question-side part and print its old and new
-    calibration (`vqa refusal`, `vqa answer-types`)."""
-    _vqa_checkpoint(model)
-    _torch_setup()
-    try:
-        typer.echo(json.dumps(refit(model, data)))
-    except ValueError as e:
-        _fail(str(e))
-
-
 @vqa_app.command("crossval")
 def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset directory"),
                  model: str = typer.Option("strong", "--model", help="paper or strong"),
@@ -344,176 +247,3 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
             _fail(str(e))
     typer.echo(json.dumps({k: v for k, v in res.items() if k != "per_fold"} if not as_json
                           else res))
-
-
-@vqa_app.command("faithfulness")
-def vqa_faithfulness(model: list[Path] = typer.Option(..., "--model",
-                                                     help="checkpoint dir(s), side by side"),
-                     drives: list[Path] = typer.Option(..., "--drives"),
-                     out: Path = typer.Option(..., "--out"),
-                     every: int = typer.Option(10, "--every", help="explain every k-th frame"),
-                     protocol: str = typer.Option(
-                         "maneuver", "--protocol", help="maneuver (the why-question's "
-                         "maneuver) or scene (the cause answers, re-rendered without their "
-                         "cause, and the maneuver part with the action question)"),
-                     as_json: bool = typer.Option(False, "--json")) -> None:
-    """Answers against what the agent did: agreement, mirror swaps, controls, flips; with
-    --protocol scene also the causes, and whether a cause answer changes when the cause is
-    taken out of the re-rendered frame."""
-    _at_least("--every", every, 1)
-    _choice("--protocol", protocol, ("maneuver", "scene"))
-    for d in drives:
-        _drive_log(d)
-    _out_dir("--out", out)
-    for m in model:
-        _vqa_checkpoint(m)
-    _torch_setup()
-    from whydrive.vqa.faithfulness import faithfulness, write_faithfulness_report
-
-    if protocol == "scene":
-        if len(model) != 1:
-            _fail(f"--model is given {len(model)} times; --protocol scene checks one model")
-        from whydrive.vqa.faithfulness import SCENE_ACTION
-        from whydrive.vqa.scene_faithfulness import scene_faithfulness, write_scene_faithfulness
-
-        with _removed_on_failure(out):
-            try:
-                res, df = scene_faithfulness(model[0], drives, every=every,
-                                             progress=not as_json)
-                man, _ = faithfulness(model[0], drives, every=every, progress=not as_json,
-                                      question=SCENE_ACTION)
-            except ValueError as e:
-                _fail(str(e))
-            report = write_scene_faithfulness(out, res, df, man)
-        typer.echo(json.dumps({**res, "maneuver": man}))
-        if not as_json:
-            typer.echo(f"report: {report}")
-        return
-
-    results = {}
-    with _removed_on_failure(out):
-        try:
-            for m in model:
-                res, df = faithfulness(m, drives, every=every, progress=not as_json)
-                results[f"{res['model']}:{m.name}"] = (res, df)
-        except ValueError as e:
-            _fail(str(e))
-        report = write_faithfulness_report(out, results)
-    summary = {k: v[0] for k, v in results.items()}
-    typer.echo(json.dumps(next(iter(summary.values())) if len(summary) == 1 else summary))
-    if not as_json:
-        typer.echo(f"report: {report}")
-
-
-def _batch_requests(batch: Path) -> list[tuple[str, Path, str, Path | None]]:
-    """(where, image, question, previous image or None) of each line of a JSONL batch."""
-    example = '{"image": "frame.jpg", "question": "Why is the car doing this?"}'
-    if not batch.is_file():
-        _fail(f"--batch {batch}: no such file; expected a JSONL file of lines like {example}")
-    try:
-        text = batch.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        _fail(f"--batch {batch}: not UTF-8 text; expected a JSONL file of lines like {example}")
-    requests = []
-    for n, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        where = f"{batch}:{n}"
-        try:
-            req = json.loads(line)
-        except json.JSONDecodeError as e:
-            _fail(f"{where}: not valid JSON ({e.msg}); expected a line like {example}")
-        if not isinstance(req, dict):
-            _fail(f"{where}: holds a JSON {type(req).__name__}; expected a line like {example}")
-        for key in ("image", "question"):
-            if not isinstance(req.get(key), str) or not req[key].strip():
-                _fail(f"{where}: field {key!r} is missing or empty; expected a line like "
-                      f"{example}")
-        prev = req.get("prev_image")
-        if prev is not None and not (isinstance(prev, str) and prev.strip()):
-            _fail(f"{where}: field 'prev_image' is {prev!r}; expected the path of an earlier "
-                  f"frame, or no such field")
-        requests.append((where, Path(req["image"]), req["question"],
-                         Path(prev) if prev else None))
-    if not requests:
-        _fail(f"--batch {batch}: holds no requests; expected lines like {example}")
-    return requests
-
-
-def _check_pair(where: str, image: Path, prev: Path | None) -> None:
-    """Both frames decode, and are of one camera (the same size)."""
-    frame = _image(image, where)
-    if prev is not None:
-        before = _image(prev, where)
-        if before.shape != frame.shape:
-            _fail(f"{where + ': ' if where else ''}the previous frame {prev} is "
-                  f"{before.shape[1]}x{before.shape[0]} and the frame {image} "
-                  f"{frame.shape[1]}x{frame.shape[0]}; expected two frames of one camera "
-                  f"(the same size)")
-
-
-@vqa_app.command("ask")
-def vqa_ask(model: Path = typer.Option(None, "--model", show_default="models/vqa-town01",
-                                       help="checkpoint directory (default: the committed "
-                                            "explainer)"),
-            image: Path = typer.Option(None, "--image"),
-            question: str = typer.Option(None, "--question"),
-            prev_image: Path = typer.Option(None, "--prev-image",
-                                            help="an earlier frame of the same camera, from "
-                                                 "which the strong model reads the motion"),
-            batch: Path = typer.Option(None, "--batch",
-                                       help='JSONL of {"image", "question"[, "prev_image"]}'),
-            as_json: bool = typer.Option(False, "--json")) -> None:
-    """Top-5 answers with probabilities for an image and a question."""
-    if batch is not None:
-        if image is not None or question is not None or prev_image is not None:
-            _fail("--batch takes images and questions from its file; leave out --image, "
-                  "--question and --prev-image")
-        requests = _batch_requests(batch)
-    else:
-        if image is None or question is None:
-            _fail("give --image and --question, or --batch FILE.jsonl")
-        if not question.strip():
-            _fail("--question is empty; expected a question such as 'Why is the car doing "
-                  "this?'")
-        requests = [("", image, question, prev_image)]
-    # Every image is decoded once before the model loads, so a bad line stops the batch
-    # before any answer is printed.
-    for where, img, _, prev in requests:
-        _check_pair(where, img, prev)
-    model = _vqa_dir(model)
-    _torch_setup()
-    from whydrive.vqa.encoders import load_rgb
-
-    ex = _explainer(model)
-    single = [r for r in requests if r[3] is None]
-    if ex.config.reads_prev_frame and single:
-        if batch is None:
-            typer.echo("note: no --prev-image: answered from a single frame, so motion is not "
-                       "seen", err=True)
-        else:
-            typer.echo(f'note: {len(single)} of {len(requests)} line(s) of {batch} have no '
-                       f'"prev_image": answered from a single frame, so motion is not seen',
-                       err=True)
-    import numpy as np
-
-    for _, img, q, prev in requests:
-        frame = load_rgb(img)
-        p, ev = ex.answer([frame], [q], None if prev is None else [load_rgb(prev)])
-        top = [(ex.answers[i], float(p[0][i])) for i in np.argsort(-p[0])[:5]]
-        # A grounding model also says where the object its answer is about is.
-        where = None
-        if ev is not None and ev[0].p_object >= 0.5:
-            where = {"box": [round(v, 1) for v in ev[0].box],
-                     "point": [round(v, 1) for v in ev[0].point],
-                     "p_object": round(ev[0].p_object, 4)}
-        if as_json or batch is not None:
-            typer.echo(json.dumps({"top5": [{"answer": a, "p": round(v, 6)} for a, v in top],
-                                   **({"evidence": where} if ev is not None else {})}))
-        else:
-            for a, v in top:
-                typer.echo(f"{v:6.3f}  {a}")
-            if where is not None:
-                x0, y0, x1, y1 = where["box"]
-                typer.echo(f"about the object at x {x0:.0f}-{x1:.0f}, y {y0:.0f}-{y1:.0f} "
-                           f"(p {where['p_object']:.2f})")

@@ -118,6 +118,14 @@ def test_scene_evaluation_reports_families_grounding_and_refusals(scene, scene_m
         assert row["split_majority"] == pytest.approx(shares.iloc[0])
         assert row["majority"] <= row["split_majority"] + 1e-12
     assert sum(r["n"] for r in res["per_family"].values()) == len(items)
+    # Per town: the families' questions of each town, which together give the family's.
+    per_town = res["per_town_family"]
+    assert set(per_town) == {it.town for it in items}
+    for f, row in res["per_family"].items():
+        cells = [per_town[t][f] for t in per_town if f in per_town[t]]
+        assert sum(c["n"] for c in cells) == row["n"]
+        assert sum(c["n"] * c["accuracy"] for c in cells) == pytest.approx(
+            row["n"] * row["accuracy"])
     g = res["grounding"]
     assert g["questions"] == sum(it.box is not None for it in items) > 0
     assert 0 <= g["pointing_strict"] <= g["pointing"] <= 1
@@ -246,7 +254,9 @@ def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, 
     assert r.exit_code == 0, r.output
     res = json.loads(r.output.strip().splitlines()[-1])
     assert "per_family" in res and "grounding" in res and "cause_confusion" in res
-    assert (tmp_path / "rep" / "report.md").read_text().count("| ") > 10
+    report = (tmp_path / "rep" / "report.md").read_text()
+    assert report.count("| ") > 10
+    assert ("## Per town" in report) == (len(res["per_town_family"]) > 1)
     # Every question's prediction, for reading the misses: the same accuracy and confusion.
     import csv
 

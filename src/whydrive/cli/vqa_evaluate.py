@@ -71,7 +71,7 @@ def vqa_evaluate(model: Path = typer.Option(..., "--model", help="checkpoint dir
             "false_premise_corrected", "true_premise_answered")
     if scene:
         keys = ("n", "accuracy", "ci95", "ece", "per_family", "baselines", "cause_confusion",
-                "grounding", "refusal", "per_town")
+                "grounding", "refusal", "per_town", "per_town_family")
     typer.echo(json.dumps({k: res[k] for k in keys if k in res}))
 
 

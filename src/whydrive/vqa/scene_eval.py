@@ -129,8 +129,19 @@ def score_scene(items: list[Item], probs: np.ndarray, answers: list[str],
                       else None, "unanswerable": int(un.sum()), "answerable": int((~un).sum())}
     if evidence is not None:
         res["grounding"] = grounding_scores(items, evidence)
+    towns = sorted({it.town for it in items})
     res["per_town"] = {t: float(correct[[i for i, it in enumerate(items) if it.town == t]].mean())
-                       for t in sorted({it.town for it in items})}
+                       for t in towns}
+    # A scene test split holds the training town's held-out episodes beside the test town's;
+    # the bars are for the town never trained on, so each family is also scored per town.
+    res["per_town_family"] = {}
+    for t in towns:
+        row = {}
+        for f in fams:
+            idx = [i for i, it in enumerate(items) if it.town == t and it.family == f]
+            if idx:
+                row[f] = {"n": len(idx), "accuracy": float(correct[idx].mean())}
+        res["per_town_family"][t] = row
     return res
 
 
@@ -304,6 +315,16 @@ def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarra
         b = res["baselines"]
         lines.append(f"| **all** | {res['n']} | **{res['accuracy']:.3f}** | " + " | ".join(
             f"{b[c[0]]:.3f}" for c in cols[1:]) + f" | {res['ece']:.3f} |")
+    if len(res.get("per_town_family", {})) > 1:
+        towns = list(res["per_town_family"])
+        lines += ["", "## Per town", "", "| family | " + " | ".join(towns) + " |",
+                  "|---" * (len(towns) + 1) + "|"]
+        for f in fams:
+            cells = [res["per_town_family"][t].get(f) for t in towns]
+            lines.append(f"| {f} | " + " | ".join(
+                f"{c['accuracy']:.3f} ({c['n']})" if c else "-" for c in cells) + " |")
+        lines.append("| **all** | " + " | ".join(f"**{res['per_town'][t]:.3f}**"
+                                                 for t in towns) + " |")
     rf = res["refusal"]
     lines += ["", "## Refusals", "",
               f"Unanswerable questions refused: {rf['unanswerable_refused']:.3f} "

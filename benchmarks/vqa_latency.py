@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> None:
         for model_dir in models or ["out/demo/vqa-strong-neutral"]:
             out = vqa_latency(model_dir, runs=a.runs, repeats=a.repeats, runtimes=runtimes,
                               torch_threads=a.torch_threads, stages=a.stages)
+            out["model_dir"] = str(model_dir)  # `model` is the kind; two models share one
             if a.synthetic and str(model_dir) == str(models[-1]):
                 out["synthetic"] = True
             print(json.dumps(out), flush=True)

@@ -28,7 +28,7 @@ MAX_BYTES = 25 * 2**20
 
 
 def _read(path: Path, name: str) -> dict:
-    f = path if path.suffix == ".json" else path / name  # a report directory or its file
+    f = path if path.is_file() or path.suffix == ".json" else path / name  # or its directory
     try:
         return json.loads(f.read_text())
     except FileNotFoundError:
@@ -115,7 +115,7 @@ def latency_figures(path: Path) -> list[dict]:
         except json.JSONDecodeError as e:
             raise SystemExit(f"{path}: line {n} is not JSON ({e}); expected the lines "
                              f"benchmarks/vqa_latency.py prints") from None
-        runs.append({"model": r.get("model"),
+        runs.append({"model": r.get("model_dir", r.get("model")),
                      **{k: r[v] for k, v in LATENCY_KEYS.items() if v in r},
                      "stages_ms": r.get("stages")})
     return runs

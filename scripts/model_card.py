@@ -127,9 +127,9 @@ def build_card(a: argparse.Namespace) -> dict:
     figs = {"model": str(a.model), "data": str(a.data), **evaluation_figures(test, para)}
     if a.faithfulness:
         figs.update(faithfulness_figures(_read(a.faithfulness, "scene_faithfulness.json")))
-    ckpt_meta = _checkpoint_meta(a.model / "model.pt")
-    if ckpt_meta.get("answer_types"):
-        figs["answer_types"] = ckpt_meta["answer_types"]
+    calibration = _answer_types_calibration(a.model / "model.pt")
+    if calibration:
+        figs["answer_types"] = calibration
     info = _read(a.data / "meta", "info.json")
     card = {
         "format": CARD_FORMAT, "version": CARD_VERSION, "made_by": a.made_by,
@@ -166,14 +166,14 @@ def build_card(a: argparse.Namespace) -> dict:
     return card
 
 
-def _checkpoint_meta(path: Path) -> dict:
+def _answer_types_calibration(path: Path) -> dict | None:
+    """How the checkpoint's answer types were fitted (`vqa.answer_types`), if it has them."""
     import torch
 
     if not path.exists():
         raise SystemExit(f"{path}: not found; expected the model.pt of `whydrive vqa train`")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    at = ckpt.get("answer_types")
-    return {"answer_types": at.get("calibration") if isinstance(at, dict) else None}
+    at = torch.load(path, map_location="cpu", weights_only=False).get("answer_types")
+    return at.get("calibration") if isinstance(at, dict) else None
 
 
 def _git_head() -> str:

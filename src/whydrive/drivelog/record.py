@@ -84,6 +84,14 @@ class DriveConfig:
     def episode_seed(self, k: int) -> int:
         return self.seed * 1_000_003 + k
 
+    def walker_counts(self) -> dict[str, int]:
+        """The walker counts that replace the traffic preset's (those not left at None)."""
+        return {name: getattr(self, name) for name in WALKER_COUNTS
+                if getattr(self, name) is not None}
+
+
+WALKER_COUNTS = ("pedestrians", "jaywalkers")
+
 
 def drive_config_of(info: dict, where: str) -> DriveConfig:
     """The DriveConfig a drive log's info records (a version 1 log's `video` flag read as
@@ -110,9 +118,7 @@ def _env_config(cfg: DriveConfig) -> EnvConfig:
     from whydrive.world.traffic import traffic_of
 
     return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
-                     traffic=traffic_of(cfg.traffic, cfg.far_signals,
-                                        pedestrians=cfg.pedestrians,
-                                        jaywalkers=cfg.jaywalkers))
+                     traffic=traffic_of(cfg.traffic, cfg.far_signals, **cfg.walker_counts()))
 
 
 def _make_policy(cfg: DriveConfig):
@@ -167,11 +173,9 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
     from whydrive.world.town import Town
     from whydrive.world.traffic import traffic_of
 
-    for name in ("pedestrians", "jaywalkers"):
-        if getattr(cfg, name) is not None:
-            positive_int(name, getattr(cfg, name), low=0)
-    traffic_of(cfg.traffic, cfg.far_signals, pedestrians=cfg.pedestrians,
-               jaywalkers=cfg.jaywalkers)
+    for name, count in cfg.walker_counts().items():
+        positive_int(name, count, low=0)
+    traffic_of(cfg.traffic, cfg.far_signals, **cfg.walker_counts())
 
     Town.named(cfg.town)
     if cfg.driver == "agent":
@@ -468,7 +472,7 @@ def _info(cfg: DriveConfig) -> dict:
     # Count overrides left at the preset's are left out too, so that drives recorded before
     # they existed resume (the writer compares the info exactly).
     config = {k: v for k, v in to_dict(cfg).items()
-              if k != "routes" and not (k in ("pedestrians", "jaywalkers") and v is None)}
+              if k != "routes" and not (k in WALKER_COUNTS and v is None)}
     info = {"town": cfg.town, "seed": cfg.seed, "driver": cfg.driver, "model": cfg.model,
             "fps": cfg.fps, "config": config,
             "env_config": to_dict(_env_config(cfg))}

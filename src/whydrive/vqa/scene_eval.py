@@ -129,19 +129,15 @@ def score_scene(items: list[Item], probs: np.ndarray, answers: list[str],
                       else None, "unanswerable": int(un.sum()), "answerable": int((~un).sum())}
     if evidence is not None:
         res["grounding"] = grounding_scores(items, evidence)
-    towns = sorted({it.town for it in items})
-    res["per_town"] = {t: float(correct[[i for i, it in enumerate(items) if it.town == t]].mean())
-                       for t in towns}
+    town = np.array([it.town for it in items])
+    family = np.array([it.family for it in items])
+    res["per_town"] = {t: float(correct[town == t].mean()) for t in sorted(set(town))}
     # A scene test split holds the training town's held-out episodes beside the test town's;
     # the bars are for the town never trained on, so each family is also scored per town.
-    res["per_town_family"] = {}
-    for t in towns:
-        row = {}
-        for f in fams:
-            idx = [i for i, it in enumerate(items) if it.town == t and it.family == f]
-            if idx:
-                row[f] = {"n": len(idx), "accuracy": float(correct[idx].mean())}
-        res["per_town_family"][t] = row
+    res["per_town_family"] = {
+        t: {f: {"n": int(m.sum()), "accuracy": float(correct[m].mean())}
+            for f in fams if (m := (town == t) & (family == f)).any()}
+        for t in res["per_town"]}
     return res
 
 

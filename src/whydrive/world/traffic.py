@@ -107,6 +107,10 @@ LIGHT_STATES = ("G", "y", "r")
 """A light shows green, yellow or red."""
 
 
+COUNTS = ("cars", "parked_cars", "pedestrians", "jaywalkers")
+"""TrafficConfig's actor counts, which `traffic_of` can change in a preset."""
+
+
 @dataclass(frozen=True)
 class TrafficConfig:
     """What moves in a town. `TrafficConfig()` is preset `none`: no actors, no lights.
@@ -149,7 +153,7 @@ class TrafficConfig:
     parked_inset_m: float = 1.15
 
     def __post_init__(self) -> None:
-        for name in ("cars", "parked_cars", "pedestrians", "jaywalkers"):
+        for name in COUNTS:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"TrafficConfig.{name} is {v!r}, expected a whole number >= 0")
@@ -179,7 +183,7 @@ class TrafficConfig:
 
     @property
     def n_actors(self) -> int:
-        return self.cars + self.parked_cars + self.pedestrians + self.jaywalkers
+        return sum(getattr(self, name) for name in COUNTS)
 
     @classmethod
     def preset(cls, name: str) -> TrafficConfig:
@@ -216,9 +220,9 @@ def traffic_of(preset: str, far_signals: bool = False,
         raise ValueError(f"{what} is set with traffic none; expected traffic light or busy "
                          f"(the counts and far heads change a preset with traffic)")
     for name in counts:
-        if name not in ("cars", "parked_cars", "pedestrians", "jaywalkers"):
-            raise ValueError(f"traffic count {name!r} is unknown: expected cars, parked_cars, "
-                             f"pedestrians or jaywalkers")
+        if name not in COUNTS:
+            raise ValueError(f"traffic count {name!r} is unknown: expected one of "
+                             f"{', '.join(COUNTS)}")
     return replace(TrafficConfig.preset(preset), far_signals=far_signals, **counts)
 
 

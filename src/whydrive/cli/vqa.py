@@ -81,6 +81,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               count_cells: bool = typer.Option(False, "--count-cells", help="strong: add the "
                                                "counting pathway (sigmoid scores per grid "
                                                "cell, summed)"),
+              object_density: bool = typer.Option(False, "--object-density", help="strong, "
+                                                  "scene dataset: add the density head "
+                                                  "(cars and pedestrians per grid cell, "
+                                                  "trained on the dataset's objects.json)"),
               init: Path = typer.Option(None, "--init", help="checkpoint to go on training "
                                         "from (its model config and weights; the start is "
                                         "scored first and kept if no epoch beats it)")
@@ -128,6 +132,14 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             _fail(f"--count-cells is for --model strong (it sums scores over the attention's "
                   f"grid cells); the {model} model pools the grid")
         kw["count_cells"] = True
+    if object_density:
+        if model != "strong":
+            _fail(f"--object-density is for --model strong (its density maps run over the "
+                  f"attention's grid cells); the {model} model pools the grid")
+        if not (data / "objects.json").is_file():
+            _fail(f"--object-density: {data / 'objects.json'} does not exist; expected a scene "
+                  f"dataset built with its objects (`dataset build --protocol scene`)")
+        kw["object_density"] = True
     if vgg_weights:
         if not vgg_weights.is_file():
             _fail(f"--vgg-weights {vgg_weights}: no such file; expected torchvision's vgg19 "
@@ -143,7 +155,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         given = [f for f, v in (("--image-encoder", image_encoder),
                                 ("--vgg-weights", vgg_weights), ("--crop-top", crop_top),
                                 ("--input-hw", input_hw),
-                                ("--count-cells", count_cells or None)) if v is not None]
+                                ("--count-cells", count_cells or None),
+                                ("--object-density", object_density or None))
+                 if v is not None]
         if given:
             _fail(f"--init {init} brings its own model config; drop {', '.join(given)}")
         start_file = init / "model.pt" if init.is_dir() else init

@@ -309,6 +309,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
                 samples.append(_counterfactual_sample(cf, key, Path(out), actors_of, empty))
                 key += 1
     answers = sorted({qa.answer for _, qas in samples for qa in qas})
+    objects = {f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg":
+               graphs[j]["objects"] for j, r in enumerate(chosen.itertuples()) if j in keep}
     info = {"protocol": "scene", "scene_version": SCENE_VERSION, "seed": cfg.seed,
             "size": cfg.size,
             "prev_offset_s": cfg.prev_offset_s, "config": to_dict(cfg), "sources": sources,
@@ -316,7 +318,32 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             **({"counterfactual": scf.card(cf_frames)} if cfg.counterfactual > 0 else {}),
             "label_source": "drive log ground truth: rows (lights, hazards, longitudinal "
                             "action, cause by intervention) and actors tables"}
-    return write_dataset(Path(out), samples, info, answers)
+    card = write_dataset(Path(out), samples, info, answers)
+    write_objects(Path(out), objects)
+    return card
+
+
+OBJECTS_FILE = "objects.json"
+OBJECTS_FORMAT, OBJECTS_VERSION = "whydrive.objects", 1
+
+
+def write_objects(root, objects: dict[str, list[dict]]) -> None:
+    """`objects.json`: every object each frame of the dataset shows, by image path: kind,
+    actor id (-1 for the light) and box (frame pixels; None for a light whose head is not
+    seen whole). The very objects the count questions count, so a model can learn to
+    count from where each one is, not only from the answers (`vqa.density`). Counterfactual
+    frames are left out: what they show is their original less its cause."""
+    from whydrive.dataset.layout import _dump
+
+    frames = {img: [{"kind": o["kind"], "id": int(o.get("light_id", o["id"])
+                                                  if o["kind"] == "traffic_light"
+                                                  else o["id"]),
+                     "box": None if o["box"] is None else [round(float(v), 1)
+                                                           for v in o["box"]]}
+                    for o in objs] for img, objs in sorted(objects.items())}
+    _dump(root / OBJECTS_FILE, {"format": OBJECTS_FORMAT, "version": OBJECTS_VERSION,
+                                "visible_min": VISIBLE_MIN, "visible_px_min": VISIBLE_PX_MIN,
+                                "frames": frames})
 
 
 def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame):

@@ -58,6 +58,11 @@ class ModelConfig:
     Hare and Prugel-Bennett, ICLR 2018). Off by default: on the scene dataset it scored
     count 0.412 against 0.453 without (README, the scene explainer's misses); the layout
     pathway already sums over the grid."""
+    object_density: bool = False
+    """strong only: a density head (`vqa.density`) maps each cell's question-independent
+    features to the expected number of cars and of pedestrians there, trained against the
+    dataset's objects (`objects.json`); the maps' sums are read by the answer head beside
+    the attention. Unlike `count_cells` the cells are told what to count."""
 
     @property
     def reads_prev_frame(self) -> bool:
@@ -195,6 +200,17 @@ class StrongVQA(nn.Module):
             nn.init.constant_(self.counter.bias, -6.0)
             self.count_proj = nn.Sequential(nn.Linear(2 * COUNT_MAPS, dim // 4), nn.ReLU())
             v_dim += dim // 4
+        if cfg.object_density:
+            from whydrive.vqa.density import DENSITY_KINDS
+
+            d = self.attention.v.out_channels
+            self.density = nn.Sequential(nn.Conv1d(d, d // 2, 1), nn.ReLU(),
+                                         nn.Conv1d(d // 2, len(DENSITY_KINDS), 1))
+            # Start near nothing counted (softplus(-4) ~ 0.02 a cell, ~9 over 448 cells).
+            nn.init.constant_(self.density[2].bias, -4.0)
+            self.density_proj = nn.Sequential(nn.Linear(2 * len(DENSITY_KINDS), dim // 4),
+                                              nn.ReLU())
+            v_dim += dim // 4
         self.v_proj = nn.Sequential(nn.Linear(v_dim, dim), nn.ReLU())
         if cfg.grounding:
             # Each cell predicts the object's box relative to itself (FCOS-style), so any
@@ -216,7 +232,10 @@ class StrongVQA(nn.Module):
         centre, log width, log height; grid cells), `objectness` (B,): the logit that the
         answer is about an object in the frame. With the image also `attention` (B, G, P):
         each glimpse's weights over the grid cells, where the answer looked; with `count_cells`
-        also `count_map` (B, COUNT_MAPS, P), each cell's share of the count."""
+        also `count_map` (B, COUNT_MAPS, P), each cell's share of the count; with
+        `object_density` also `density` (frames, kinds, P): the expected number of each
+        `vqa.density.DENSITY_KINDS` kind in each cell, one row per grid of the batch (per
+        distinct frame where `image_index` is given)."""
         qv = batch["qvec"] if self.cfg.use_question else \
             self.null_question.expand(batch["qvec"].shape[0], -1)
         q = self.q_proj(qv)
@@ -229,9 +248,17 @@ class StrongVQA(nn.Module):
             cells, layout = self.attention.cells(grid), self.layout(grid)
             motion = self.motion(grid - batch["prev_grid"]) if self.cfg.use_prev_frame \
                 else None
+            counted = None
+            if self.cfg.object_density:
+                # Per frame (before the questions' index): the map is the frame's, whatever
+                # is asked.
+                out["density"] = F.softplus(self.density(cells))  # (frames, kinds, P)
+                n = out["density"].sum(dim=2)
+                counted = self.density_proj(torch.cat([n, torch.log1p(n)], dim=1))
             if idx is not None:
                 cells, layout = cells[idx], layout[idx]
                 motion = motion[idx] if motion is not None else None
+                counted = counted[idx] if counted is not None else None
             attended, scores, h = self.attention.attend(cells, q)
             out["attention"] = torch.softmax(scores, dim=2)
             parts = [layout, attended] + ([motion] if motion is not None else [])
@@ -240,6 +267,8 @@ class StrongVQA(nn.Module):
                 n = c.sum(dim=2)
                 parts.append(self.count_proj(torch.cat([n, torch.log1p(n)], dim=1)))
                 out["count_map"] = c
+            if counted is not None:
+                parts.append(counted)
             v = self.v_proj(torch.cat(parts, dim=1))
             if self.cfg.grounding:
                 out["ground"] = scores[:, 0]

@@ -52,6 +52,9 @@ class TrainConfig:
     """Grounding models: weight of the box regression (smooth L1, grid cells)."""
     objectness_weight: float = 0.2
     """Grounding models: weight of the objectness (is the answer about an object)."""
+    density_weight: float = 1.0
+    """Object-density models (`ModelConfig.object_density`): weight of the density maps'
+    loss (`vqa.train._density_loss`) beside the answer's."""
     members: int = 1
     """Answer heads trained alike from seeds `seed`, `seed + 1`, ...; the model answers with
     their mean probabilities. They share the frozen image features, so each extra member

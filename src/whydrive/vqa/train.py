@@ -104,12 +104,17 @@ class Batcher:
 
     def __init__(self, cfg: ModelConfig, cache: FeatureCache, vocab: Vocabulary,
                  answers: list[str], sentences: SentenceEmbeddings | None,
-                 geometry: GridGeometry | None = None) -> None:
+                 geometry: GridGeometry | None = None,
+                 objects: dict[str, list] | None = None) -> None:
         self.cfg, self.cache, self.vocab = cfg, cache, vocab
         self.answer_index = {a: i for i, a in enumerate(answers)}
         self.sentences = sentences
         self.geometry = geometry
+        self.objects = objects
+        """`vqa.density.read_objects`'s table: with it (and a geometry), batches carry
+        the density maps' targets."""
         self._targets: dict[tuple, tuple] = {}
+        self._density: dict[str, np.ndarray | None] = {}
 
     def __call__(self, exs: list[Example], by_frame: bool = False) -> dict:
         """`by_frame`: grids once per distinct frame, with `image_index` giving each
@@ -118,13 +123,15 @@ class Batcher:
             first: dict[tuple[str, str], int] = {}
             index = [first.setdefault((e.image, e.prev), len(first)) for e in exs]
             frames = list(first)
-            pooled, grid = self.cache.get([f[0] for f in frames])
+            grid_images = [f[0] for f in frames]
+            pooled, grid = self.cache.get(grid_images)
             batch = {"pooled": pooled[index], "grid": grid,
                      "image_index": torch.tensor(index)}
             if self.cfg.reads_prev_frame:
                 batch["prev_grid"] = self.cache.get([f[1] for f in frames])[1]
         else:
-            pooled, grid = self.cache.get([e.image for e in exs])
+            grid_images = [e.image for e in exs]
+            pooled, grid = self.cache.get(grid_images)
             batch = {"pooled": pooled, "grid": grid}
             if self.cfg.reads_prev_frame:
                 batch["prev_grid"] = self.cache.get([e.prev for e in exs])[1]
@@ -140,7 +147,32 @@ class Batcher:
             zero = (np.zeros(cells, np.float32), np.zeros((cells, 4), np.float32))
             batch["ground_target"] = torch.from_numpy(np.stack([(t or zero)[0] for t in ts]))
             batch["box_target"] = torch.from_numpy(np.stack([(t or zero)[1] for t in ts]))
+        if self.cfg.object_density and self.objects is not None and self.geometry is not None:
+            ds = [self._density_target(k) for k in grid_images]
+            blank = next((d for d in ds if d is not None), None)
+            if blank is not None:
+                blank = np.zeros_like(blank)
+                batch["has_density"] = torch.tensor([d is not None for d in ds],
+                                                    dtype=torch.float32)
+                batch["density_target"] = torch.from_numpy(
+                    np.stack([blank if d is None else d for d in ds]))
         return batch
+
+    def _density_target(self, key: str) -> np.ndarray | None:
+        """The density maps' target of a grid's image key ('mirror:' flipped); None where
+        the dataset lists no objects for it (counterfactual frames) or the frame is an
+        augmented crop (its boxes no longer hold)."""
+        if key not in self._density:
+            from whydrive.vqa.augment import parse_key
+            from whydrive.vqa.density import density_target
+
+            aug = parse_key(key)
+            image, crop = (key, False) if aug is None else (aug[3], aug[1])
+            mirrored = image.startswith("mirror:")
+            objs = self.objects.get(image.removeprefix("mirror:"))
+            self._density[key] = None if objs is None or crop else \
+                density_target(objs, self.geometry, mirrored)
+        return self._density[key]
 
     def _box_targets(self, box, mirrored: bool):
         if box is None:
@@ -187,7 +219,8 @@ def _swap_images(batch: dict, share: float) -> None:
     swap = torch.rand(n) < share
     other = torch.randperm(n)
     # Grounding targets belong to the image: they move with it.
-    keys = ("pooled", "grid", "prev_grid", "ground_target", "box_target")
+    keys = ("pooled", "grid", "prev_grid", "ground_target", "box_target", "has_density",
+            "density_target")
     if "image_index" in batch:  # grids are per frame: swap the questions' frame indices
         keys = ("pooled", "image_index", "ground_target", "box_target")
     for key in keys:
@@ -199,11 +232,17 @@ def _swap_images(batch: dict, share: float) -> None:
 def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
     """The answer's cross-entropy; with grounding also the pointer's cross-entropy against
     the box's cell shares, the box regression (smooth L1) in every cell the box covers and
-    the objectness (whether the answer is about an object)."""
-    if not (model.cfg.grounding and "has_box" in b and model.cfg.use_image):
+    the objectness (whether the answer is about an object); with object density also the
+    density maps' (`_density_loss`)."""
+    dense = "has_density" in b
+    if not ((model.cfg.grounding and "has_box" in b) or dense) or not model.cfg.use_image:
         return F.cross_entropy(model(b), b["target"], ignore_index=-100)
     out = model.outputs(b)
     loss = F.cross_entropy(out["logits"], b["target"], ignore_index=-100)
+    if "density" in out:
+        loss = loss + tcfg.density_weight * _density_loss(out["density"], b)
+    if not (model.cfg.grounding and "has_box" in b):
+        return loss
     loss = loss + tcfg.objectness_weight * F.binary_cross_entropy_with_logits(
         out["objectness"], b["has_box"])
     m = b["has_box"] > 0
@@ -215,6 +254,19 @@ def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
         box = ((cover * l1).sum(1) / cover.sum(1).clamp_min(1.0)).mean()
         loss = loss + tcfg.point_weight * point + tcfg.box_weight * box
     return loss
+
+
+def _density_loss(density: torch.Tensor, b: dict) -> torch.Tensor:
+    """The density maps against their targets, over the grids with objects listed: each
+    cell's squared error summed over the grid (where the objects are), plus each kind's
+    count's smooth L1 (how many)."""
+    m = b["has_density"] > 0
+    if not m.any():
+        return density.sum() * 0.0
+    d, t = density[m], b["density_target"][m]
+    cells = ((d - t) ** 2).sum(2).mean()
+    counts = F.smooth_l1_loss(d.sum(2), t.sum(2))
+    return cells + counts
 
 
 def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],
@@ -352,11 +404,16 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
     sentences = SentenceEmbeddings() if mcfg.kind == "strong" else None
     frame_hw = tuple(load_rgb(data / items[0].image).shape[:2])
     geometry = (GridGeometry(frame_hw, mcfg.crop_top, mcfg.pointer_hw(grid_hw))
-                if mcfg.grounding else None)
+                if mcfg.grounding or mcfg.object_density else None)
     if mcfg.grounding and not any(i.box for i in items):
         raise ValueError(f"{data / (tcfg.split + '.csv')}: no row has a Box; a grounding "
                          f"model needs a scene dataset (`dataset build --protocol scene`)")
-    batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry)
+    objects = None
+    if mcfg.object_density:
+        from whydrive.vqa.density import read_objects
+
+        objects = read_objects(data)
+    batcher = Batcher(mcfg, cache, vocab, answers, sentences, geometry, objects)
     starts = (_init_weights(start_model, start, tcfg.init, mcfg, answers, data)
               if start else None)
     fitted = []

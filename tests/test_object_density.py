@@ -161,3 +161,13 @@ def test_object_density_model_trains_on_a_scene_dataset_and_loads(scene, tmp_pat
     frame = load_rgb(ds / images[0])
     best = Explainer(tmp_path / "m").explain(frame, "How many cars can you see?", frame)[0]
     assert best.answer in {"0.", "1.", "2.", "3 or more."}
+    from whydrive.vqa.scene_eval import evaluate_scene
+
+    res = evaluate_scene(tmp_path / "m", ds, "test", out=tmp_path / "eval", baselines=False,
+                         progress=False)
+    d = res["density"]
+    assert d["frames"] == len({r["Path"] for r in csv.DictReader((ds / "test.csv").open())})
+    for kind in DENSITY_KINDS:
+        assert 0 <= d[kind]["exact_right"] <= d[kind]["capped_right"] <= 1
+        assert d[kind]["mae"] >= 0
+    assert "## Object density" in (tmp_path / "eval" / "report.md").read_text()

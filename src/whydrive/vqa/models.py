@@ -225,6 +225,11 @@ class StrongVQA(nn.Module):
     def forward(self, batch: dict) -> torch.Tensor:
         return self.outputs(batch)["logits"]
 
+    def density_map(self, cells: torch.Tensor) -> torch.Tensor:
+        """`object_density`: the expected number of each `vqa.density.DENSITY_KINDS` kind in
+        each cell (frames, kinds, P), from the cells' features (`attention.cells(grid)`)."""
+        return F.softplus(self.density(cells))
+
     def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """`logits` (B, answers); with grounding and the image also `ground` (B, P): the
         pointer's scores over grid cells (the first glimpse's, before its softmax), `box`
@@ -252,7 +257,7 @@ class StrongVQA(nn.Module):
             if self.cfg.object_density:
                 # Per frame (before the questions' index): the map is the frame's, whatever
                 # is asked.
-                out["density"] = F.softplus(self.density(cells))  # (frames, kinds, P)
+                out["density"] = self.density_map(cells)
                 n = out["density"].sum(dim=2)
                 counted = self.density_proj(torch.cat([n, torch.log1p(n)], dim=1))
             if idx is not None:

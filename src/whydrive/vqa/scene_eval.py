@@ -212,6 +212,8 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
                            if top else 0.0)
         row["split_majority"] = (Counter(i.answer for i in fam_items).most_common(1)[0][1]
                                  / len(fam_items))
+    if model.cfg.object_density and (data / "objects.json").is_file():
+        res["density"] = density_scores(model, ckpt, data, items)
     if baselines:
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
         res["baselines"] = {}
@@ -230,6 +232,40 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
     if out is not None:
         write_scene_report(Path(out), res, items, probs, ckpt["answers"], evidence, data)
     return res
+
+
+def density_scores(model, ckpt: dict, data: Path, items: list[Item]) -> dict:
+    """An object-density model's maps against the dataset's objects (`vqa.density`), on
+    the split's frames: per kind, the mean absolute error of the maps' sums, and how often
+    the sum rounded is the listed count, capped as the count questions cap it ("3 or
+    more") and exactly. Tells the density head's counting from the answer head's reading
+    of it."""
+    from whydrive.vqa.density import DENSITY_KINDS, read_objects
+
+    objects = read_objects(data)
+    images = sorted({it.image for it in items if it.image in objects})
+    batcher, _ = batcher_for(model, ckpt, data, [], progress=False)
+    batcher.cache.ensure(images, progress=False)
+    members = list(model.members) if hasattr(model, "members") else [model]
+    sums = []
+    with torch.no_grad():
+        for i in range(0, len(images), 128):
+            _, grid = batcher.cache.get(images[i:i + 128])
+            sums.append(torch.stack([m.density_map(m.attention.cells(grid)).sum(2)
+                                     for m in members]).mean(0))
+    got = torch.cat(sums).numpy() if sums else np.zeros((0, len(DENSITY_KINDS)))
+    want = np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
+                     for im in images]).reshape(-1, len(DENSITY_KINDS))
+    out = {"frames": len(images)}
+    for j, kind in enumerate(DENSITY_KINDS):
+        r = np.rint(got[:, j])
+        out[kind] = {"mean_listed": float(want[:, j].mean()) if len(images) else 0.0,
+                     "mae": float(np.abs(got[:, j] - want[:, j]).mean()) if len(images)
+                     else 0.0,
+                     "capped_right": float((np.minimum(r, 3) == np.minimum(want[:, j], 3))
+                                           .mean()) if len(images) else 0.0,
+                     "exact_right": float((r == want[:, j]).mean()) if len(images) else 0.0}
+    return out
 
 
 def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarray,
@@ -339,6 +375,18 @@ def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarra
             lines.append(f"| {f} | {r['n']} | {r['pointing']:.3f} | "
                          f"{r['pointing_strict']:.3f} | {r['iou_at_least_0.5']:.3f} |")
         lines += ["", "![grounding](grounding_examples.png)", ""]
+    if "density" in res:
+        d = res["density"]
+        lines += ["## Object density", "",
+                  f"The density maps' sums against the objects listed for the split's "
+                  f"{d['frames']} frames (`objects.json`):", "",
+                  "| kind | mean listed | mean abs. error | right, capped at 3 | right |",
+                  "|---|---|---|---|---|"]
+        for kind, r in d.items():
+            if kind != "frames":
+                lines.append(f"| {kind} | {r['mean_listed']:.2f} | {r['mae']:.3f} | "
+                             f"{r['capped_right']:.3f} | {r['exact_right']:.3f} |")
+        lines.append("")
     lines += ["## Figures", "", "![per family](per_family.png)",
               "![cause confusion](cause_confusion.png)", ""]
     (out / "report.md").write_text("\n".join(lines))

@@ -4,7 +4,8 @@
 which costs as long again as the model's own epochs. Heads train on one thread
 (`vqa.train`), so on two cores the baselines can run beside the model's epochs, on the
 same feature cache. This trains them with the configs `vqa train` gives for the same flags
-(`--model strong --select accuracy --epochs E --image-encoder ENC --seed S`), into
+(`--model strong --select accuracy --epochs E --image-encoder ENC --seed S
+[--object-density [--density-kernel K]]`), into
 OUT/question_only and OUT/image_only; copy OUT into the model's `baselines/` and
 `vqa evaluate` uses them (it checks the configs and dataset first, and trains them again if
 they differ).
@@ -27,6 +28,9 @@ def main() -> None:
     ap.add_argument("--select", default="accuracy")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--image-encoder", default=None)
+    ap.add_argument("--object-density", action="store_true",
+                    help="as vqa train --object-density")
+    ap.add_argument("--density-kernel", type=int, default=None, choices=[1, 3])
     ap.add_argument("--which", nargs="+", default=["question_only", "image_only"],
                     choices=["question_only", "image_only"])
     args = ap.parse_args()
@@ -40,6 +44,10 @@ def main() -> None:
     torch.set_flush_denormal(True)  # as `whydrive vqa train` runs
 
     kw = {"image_encoder": args.image_encoder} if args.image_encoder else {}
+    if args.object_density:
+        kw["object_density"] = True
+    if args.density_kernel is not None:
+        kw["density_kernel"] = args.density_kernel
     mcfg = config_for("strong", args.data, **kw)
     tcfg = train_config_for("strong", args.data, split="train", seed=args.seed,
                             epochs=args.epochs, select=args.select)

@@ -78,7 +78,8 @@ def test_read_objects_refuses_what_is_not_an_objects_file(tmp_path):
         read_objects(tmp_path)
 
 
-def test_density_head_learns_to_count_lit_cells():
+@pytest.mark.parametrize("kernel", [1, 3])
+def test_density_head_learns_to_count_lit_cells(kernel):
     """Grids where 0-5 of 8 cells are lit, the lit cells as objects: trained on the density
     loss alone, each grid's map, rounded, sums to its count (seeded; seconds)."""
     import torch
@@ -99,9 +100,9 @@ def test_density_head_learns_to_count_lit_cells():
                  "has_density": torch.ones(n), "density_target": target}, target)
 
     torch.manual_seed(0)
-    model = StrongVQA(ModelConfig(kind="strong", use_prev_frame=False, object_density=True),
-                      8, (2, 4), 16, 4, dim=64)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    model = StrongVQA(ModelConfig(kind="strong", use_prev_frame=False, object_density=True,
+                                  density_kernel=kernel), 8, (2, 4), 16, 4, dim=64)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     x, _ = data(1024, 0)
     for _ in range(8):
         for i in range(0, 1024, 64):

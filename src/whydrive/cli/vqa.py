@@ -85,6 +85,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                                   "scene dataset: add the density head "
                                                   "(cars and pedestrians per grid cell, "
                                                   "trained on the dataset's objects.json)"),
+              density_kernel: int = typer.Option(None, "--density-kernel", help="with "
+                                                 "--object-density: 1 (each cell alone, "
+                                                 "default) or 3 (3x3 convolutions over the "
+                                                 "cells first)"),
               init: Path = typer.Option(None, "--init", help="checkpoint to go on training "
                                         "from (its model config and weights; the start is "
                                         "scored first and kept if no epoch beats it)")
@@ -140,6 +144,12 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             _fail(f"--object-density: {data / 'objects.json'} does not exist; expected a scene "
                   f"dataset built with its objects (`dataset build --protocol scene`)")
         kw["object_density"] = True
+    if density_kernel is not None:
+        if not object_density:
+            _fail(f"--density-kernel {density_kernel} is for --object-density; add it or drop "
+                  f"--density-kernel")
+        _choice("--density-kernel", str(density_kernel), ("1", "3"))
+        kw["density_kernel"] = density_kernel
     if vgg_weights:
         if not vgg_weights.is_file():
             _fail(f"--vgg-weights {vgg_weights}: no such file; expected torchvision's vgg19 "
@@ -156,7 +166,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                                 ("--vgg-weights", vgg_weights), ("--crop-top", crop_top),
                                 ("--input-hw", input_hw),
                                 ("--count-cells", count_cells or None),
-                                ("--object-density", object_density or None))
+                                ("--object-density", object_density or None),
+                                ("--density-kernel", density_kernel))
                  if v is not None]
         if given:
             _fail(f"--init {init} brings its own model config; drop {', '.join(given)}")

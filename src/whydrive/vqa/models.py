@@ -63,6 +63,10 @@ class ModelConfig:
     features to the expected number of cars and of pedestrians there, trained against the
     dataset's objects (`objects.json`); the maps' sums are read by the answer head beside
     the attention. Unlike `count_cells` the cells are told what to count."""
+    density_kernel: int = 1
+    """object_density: 1, the head reads each cell alone (two 1x1 layers); 3, two 3x3
+    convolutions over the cell grid first, so that a cell sees its neighbours (how far a
+    car it is part of extends, and so what share of its unit mass is this cell's)."""
 
     @property
     def reads_prev_frame(self) -> bool:
@@ -204,10 +208,18 @@ class StrongVQA(nn.Module):
             from whydrive.vqa.density import DENSITY_KINDS
 
             d = self.attention.v.out_channels
-            self.density = nn.Sequential(nn.Conv1d(d, d // 2, 1), nn.ReLU(),
-                                         nn.Conv1d(d // 2, len(DENSITY_KINDS), 1))
+            if cfg.density_kernel not in (1, 3):
+                raise ValueError(f"density_kernel is {cfg.density_kernel}, expected 1 or 3")
+            self.cells_hw = cfg.pointer_hw(grid_hw)
+            if cfg.density_kernel == 1:
+                self.density = nn.Sequential(nn.Conv1d(d, d // 2, 1), nn.ReLU(),
+                                             nn.Conv1d(d // 2, len(DENSITY_KINDS), 1))
+            else:
+                self.density = nn.Sequential(nn.Conv2d(d, 64, 3, padding=1), nn.ReLU(),
+                                             nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
+                                             nn.Conv2d(64, len(DENSITY_KINDS), 1))
             # Start near nothing counted (softplus(-4) ~ 0.02 a cell, ~9 over 448 cells).
-            nn.init.constant_(self.density[2].bias, -4.0)
+            nn.init.constant_(self.density[-1].bias, -4.0)
             self.density_proj = nn.Sequential(nn.Linear(2 * len(DENSITY_KINDS), dim // 4),
                                               nn.ReLU())
             v_dim += dim // 4
@@ -228,7 +240,10 @@ class StrongVQA(nn.Module):
     def density_map(self, cells: torch.Tensor) -> torch.Tensor:
         """`object_density`: the expected number of each `vqa.density.DENSITY_KINDS` kind in
         each cell (frames, kinds, P), from the cells' features (`attention.cells(grid)`)."""
-        return F.softplus(self.density(cells))
+        if self.cfg.density_kernel == 1:
+            return F.softplus(self.density(cells))
+        b, d, _ = cells.shape
+        return F.softplus(torch.flatten(self.density(cells.view(b, d, *self.cells_hw)), 2))
 
     def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """`logits` (B, answers); with grounding and the image also `ground` (B, P): the

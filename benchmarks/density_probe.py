@@ -5,9 +5,9 @@ spatial context counts better from the same cells (a probe).
         [--probe-epochs 6 --probe-frames 6000 --kernel 3]
 
 Prints JSON: for the test split's frames (and `--train-frames` of the training split's),
-per kind and minimum box area (frame pixels), the mean listed count, the maps' mean
-absolute error and how often the rounded sum is the count; with `--probe-epochs` also a
-fresh head (two KxK convolutions, as `--density-kernel K` builds) trained on the model's
+per kind, the mean listed count, the maps' mean absolute error and how often the rounded
+sum is the count (`vqa.density.count_scores`); with `--probe-epochs` also a fresh head
+(`vqa.density.DensityHead`, the one `--density-kernel K` builds) trained on the model's
 fixed cells of `--probe-frames` training frames, scored after each epoch on the test
 frames (its error with the questions' "3 or more" cap too). Seeded; the cells are computed
 once from the dataset's feature cache.
@@ -23,14 +23,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from whydrive.vqa.checkpoint import load_checkpoint
-from whydrive.vqa.density import DENSITY_KINDS, density_target, read_objects
+from whydrive.vqa.density import (
+    DENSITY_KINDS,
+    DensityHead,
+    count_scores,
+    density_loss,
+    density_target,
+    read_objects,
+)
 from whydrive.vqa.evaluate import batcher_for
 from whydrive.vqa.grounding import GridGeometry
-
-AREAS = (0, 100, 200, 400, 800, 1600)
 
 
 def frames(data: Path, split: str, objects: dict, n: int, seed: int) -> list[str]:
@@ -39,18 +43,32 @@ def frames(data: Path, split: str, objects: dict, n: int, seed: int) -> list[str
     return list(np.random.default_rng(seed).permutation(have)[:n])
 
 
-def by_size(sums: np.ndarray, images: list[str], objects: dict) -> dict:
-    out = {}
-    for k, kind in enumerate(DENSITY_KINDS):
-        out[kind] = {}
-        for area in AREAS:
-            want = np.array([sum(j == k and (b[2] - b[0]) * (b[3] - b[1]) >= area
-                                 for j, b in objects[im]) for im in images])
-            out[kind][str(area)] = {"mean_listed": round(float(want.mean()), 3),
-                                    "mae": round(float(np.abs(sums[:, k] - want).mean()), 3),
-                                    "right": round(float((np.rint(sums[:, k]) == want).mean()),
-                                                   3)}
-    return out
+def fit_probe(head: torch.nn.Module, xtr: torch.Tensor, ytr: torch.Tensor,
+              xte: torch.Tensor, yte: torch.Tensor, epochs: int, lr: float,
+              on_epoch=None) -> list[dict]:
+    """Train a density head (`vqa.density.DensityHead`) on fixed features (N, D, P) and
+    their targets with `vqa.density.density_loss`, scoring the test frames' counts after
+    each epoch (`count_scores`: mean absolute error, right with the "3 or more" cap)."""
+    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    curve = []
+    for epoch in range(epochs):
+        perm = torch.randperm(len(xtr))
+        for i in range(0, len(xtr), 64):
+            j = perm[i:i + 64]
+            loss = density_loss(head(xtr[j].float()), ytr[j])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            got = torch.cat([head(xte[i:i + 256].float()).sum(2)
+                             for i in range(0, len(xte), 256)])
+        scores = count_scores(got.numpy(), yte.sum(2).numpy())
+        curve.append({"epoch": epoch,
+                      **{m: {k: round(v[m], 3) for k, v in scores.items()}
+                         for m in ("mae", "capped_right")}})
+        if on_epoch is not None:
+            on_epoch(curve[-1])
+    return curve
 
 
 def main() -> None:
@@ -90,7 +108,9 @@ def main() -> None:
         images = frames(args.data, split, objects, n, args.seed)
         with torch.no_grad():
             sums = model.density_map(cells(images)).sum(2).numpy()
-        res[split] = {"frames": len(images), "by_min_area_px": by_size(sums, images, objects)}
+        want = np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
+                         for im in images])
+        res[split] = {"frames": len(images), **count_scores(sums, want)}
     if args.probe_epochs:
         t0 = time.monotonic()
         tr = frames(args.data, "train", objects, args.probe_frames, args.seed)
@@ -98,38 +118,9 @@ def main() -> None:
         xtr, xte = cells(tr), cells(te)
         ytr = torch.from_numpy(np.stack([density_target(objects[i], geo) for i in tr]))
         yte = torch.from_numpy(np.stack([density_target(objects[i], geo) for i in te]))
-        h, w = geo.grid_hw
-        d, k = xtr.shape[1], args.kernel
-        head = torch.nn.Sequential(
-            torch.nn.Conv2d(d, 64, k, padding=k // 2), torch.nn.ReLU(),
-            torch.nn.Conv2d(64, 64, k, padding=k // 2), torch.nn.ReLU(),
-            torch.nn.Conv2d(64, len(DENSITY_KINDS), 1))
-        torch.nn.init.constant_(head[-1].bias, -4.0)
-        opt = torch.optim.Adam(head.parameters(), lr=5e-4)
-
-        def run(x: torch.Tensor) -> torch.Tensor:
-            return F.softplus(torch.flatten(head(x.view(x.shape[0], d, h, w)), 2))
-
-        curve = []
-        cap = torch.tensor(3.0)
-        for epoch in range(args.probe_epochs):
-            perm = torch.randperm(len(tr))
-            for i in range(0, len(tr), 64):
-                j = perm[i:i + 64]
-                p, t = run(xtr[j]), ytr[j]
-                loss = ((p - t) ** 2).sum(2).mean() + F.smooth_l1_loss(p.sum(2), t.sum(2))
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            with torch.no_grad():
-                s = torch.cat([run(xte[i:i + 256]).sum(2) for i in range(0, len(te), 256)])
-            want = yte.sum(2)
-            mae = (s - want).abs().mean(0).tolist()
-            right = (torch.minimum(s.round(), cap) == torch.minimum(want.round(), cap)
-                     ).float().mean(0).tolist()
-            curve.append({"epoch": epoch, "mae": dict(zip(DENSITY_KINDS, mae, strict=True)),
-                          "capped_right": dict(zip(DENSITY_KINDS, right, strict=True))})
-        res["probe"] = {"kernel": k, "train_frames": len(tr), "test_frames": len(te),
+        head = DensityHead(xtr.shape[1], args.kernel, geo.grid_hw)
+        curve = fit_probe(head, xtr, ytr, xte, yte, args.probe_epochs, 5e-4)
+        res["probe"] = {"kernel": args.kernel, "train_frames": len(tr), "test_frames": len(te),
                         "epochs": curve, "wall_s": round(time.monotonic() - t0, 1)}
     print(json.dumps(res, indent=1))
 

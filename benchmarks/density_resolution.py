@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+from density_probe import fit_probe  # benchmarks/, the script's own folder
 
-from whydrive.vqa.density import DENSITY_KINDS, density_target, read_objects
+from whydrive.vqa.density import DensityHead, density_target, read_objects
 from whydrive.vqa.encoders import EfficientNetLiteEncoder, load_rgb
 from whydrive.vqa.grounding import GridGeometry
 
@@ -94,7 +94,6 @@ def main() -> None:
     res: dict = {"data": str(args.data), "train_frames": len(tr), "test_frames": len(te),
                  "epochs": args.epochs, "lr": args.lr,
                  "features_s": round(time.monotonic() - t0, 1), "strides": {}}
-    cap = torch.tensor(3.0)
     for s in (8, 16):
         torch.manual_seed(args.seed)
         # Standardised per channel (on the training frames): the raw blocks' scales differ
@@ -106,39 +105,10 @@ def main() -> None:
         geo = GridGeometry(tuple(frame_hw), CROP_TOP, (h, w))
         ytr = torch.from_numpy(np.stack([density_target(objects[i], geo) for i in tr]))
         yte = torch.from_numpy(np.stack([density_target(objects[i], geo) for i in te]))
-        head = torch.nn.Sequential(
-            torch.nn.Conv2d(c, 64, 3, padding=1), torch.nn.ReLU(),
-            torch.nn.Conv2d(64, 64, 3, padding=1), torch.nn.ReLU(),
-            torch.nn.Conv2d(64, len(DENSITY_KINDS), 1))
-        torch.nn.init.constant_(head[-1].bias, -4.0)
-        opt = torch.optim.Adam(head.parameters(), lr=args.lr)
-
-        def run(x: torch.Tensor, head=head) -> torch.Tensor:
-            return F.softplus(torch.flatten(head(x.float()), 2))
-
-        curve = []
+        head = DensityHead(c, 3, (h, w))
         t1 = time.monotonic()
-        for epoch in range(args.epochs):
-            perm = torch.randperm(len(tr))
-            for i in range(0, len(tr), 64):
-                j = perm[i:i + 64]
-                p, t = run(xtr[j]), ytr[j]
-                loss = ((p - t) ** 2).sum(2).mean() + F.smooth_l1_loss(p.sum(2), t.sum(2))
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            with torch.no_grad():
-                got = torch.cat([run(xte[i:i + 256]).sum(2) for i in range(0, len(te), 256)])
-            want = yte.sum(2)
-            mae = (got - want).abs().mean(0).tolist()
-            right = (torch.minimum(got.round(), cap) == torch.minimum(want.round(), cap)
-                     ).float().mean(0).tolist()
-            curve.append({"epoch": epoch,
-                          "mae": {k: round(v, 3) for k, v in zip(DENSITY_KINDS, mae,
-                                                                 strict=True)},
-                          "capped_right": {k: round(v, 3) for k, v in zip(DENSITY_KINDS, right,
-                                                                          strict=True)}})
-            print(json.dumps({"stride": s, **curve[-1]}), flush=True)
+        curve = fit_probe(head, xtr.flatten(2), ytr, xte.flatten(2), yte, args.epochs, args.lr,
+                          lambda row, s=s: print(json.dumps({"stride": s, **row}), flush=True))
         res["strides"][str(s)] = {"grid": [h, w], "channels": c, "epochs": curve,
                                   "train_s": round(time.monotonic() - t1, 1)}
     print(json.dumps(res, indent=1))

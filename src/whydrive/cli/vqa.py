@@ -140,8 +140,10 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         if model != "strong":
             _fail(f"--object-density is for --model strong (its density maps run over the "
                   f"attention's grid cells); the {model} model pools the grid")
-        if not (data / "objects.json").is_file():
-            _fail(f"--object-density: {data / 'objects.json'} does not exist; expected a scene "
+        from whydrive.dataset.scene_build import OBJECTS_FILE
+
+        if not (data / OBJECTS_FILE).is_file():
+            _fail(f"--object-density: {data / OBJECTS_FILE} does not exist; expected a scene "
                   f"dataset built with its objects (`dataset build --protocol scene`)")
         kw["object_density"] = True
     if density_kernel is not None:

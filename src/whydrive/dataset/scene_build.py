@@ -329,15 +329,15 @@ OBJECTS_FORMAT, OBJECTS_VERSION = "whydrive.objects", 1
 
 def write_objects(root, objects: dict[str, list[dict]]) -> None:
     """`objects.json`: every object each frame of the dataset shows, by image path: kind,
-    actor id (-1 for the light) and box (frame pixels; None for a light whose head is not
-    seen whole). The very objects the count questions count, so a model can learn to
-    count from where each one is, not only from the answers (`vqa.density`). Counterfactual
-    frames are left out: what they show is their original less its cause."""
+    id (the actor's; the light's own id for the light) and box (frame pixels; None for a
+    light whose head is not seen whole). The very objects the count questions count, so a
+    model can learn to count from where each one is, not only from the answers
+    (`vqa.density`). Counterfactual frames are left out: what they show is their original
+    less its cause."""
     from whydrive.dataset.layout import _dump
 
-    frames = {img: [{"kind": o["kind"], "id": int(o.get("light_id", o["id"])
-                                                  if o["kind"] == "traffic_light"
-                                                  else o["id"]),
+    # Only the light's scene-graph entry has a light_id (its actor id is -1).
+    frames = {img: [{"kind": o["kind"], "id": int(o.get("light_id", o["id"])),
                      "box": None if o["box"] is None else [round(float(v), 1)
                                                            for v in o["box"]]}
                     for o in objs] for img, objs in sorted(objects.items())}

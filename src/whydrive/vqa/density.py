@@ -18,6 +18,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 
 from whydrive.dataset.scene_build import OBJECTS_FILE, OBJECTS_FORMAT
 from whydrive.vqa.grounding import GridGeometry, cell_targets
@@ -79,4 +82,55 @@ def density_target(objects: list[tuple[int, Box]], geometry: GridGeometry,
         g = geometry.to_grid(box)
         if g is not None:
             out[k] += cell_targets(g, geometry.grid_hw)[0]
+    return out
+
+
+class DensityHead(nn.Sequential):
+    """The density maps from cells' features (B, D, P) -> (B, kinds, P), each cell's
+    expected number of each `DENSITY_KINDS` kind (softplus). Kernel 1: two 1x1 layers, each
+    cell alone; kernel 3: two 3x3 convolutions over the `cells_hw` grid first, so that a
+    cell sees its neighbours (how far an object it is part of extends)."""
+
+    def __init__(self, channels: int, kernel: int, cells_hw: tuple[int, int]) -> None:
+        if kernel == 1:
+            layers = [nn.Conv1d(channels, channels // 2, 1), nn.ReLU(),
+                      nn.Conv1d(channels // 2, len(DENSITY_KINDS), 1)]
+        elif kernel == 3:
+            layers = [nn.Conv2d(channels, 64, 3, padding=1), nn.ReLU(),
+                      nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
+                      nn.Conv2d(64, len(DENSITY_KINDS), 1)]
+        else:
+            raise ValueError(f"density_kernel is {kernel}, expected 1 or 3")
+        super().__init__(*layers)
+        self.kernel, self.cells_hw = kernel, tuple(cells_hw)
+        # Start near nothing counted (softplus(-4) ~ 0.02 a cell, ~9 over 448 cells).
+        nn.init.constant_(self[-1].bias, -4.0)
+
+    def forward(self, cells: torch.Tensor) -> torch.Tensor:
+        if self.kernel == 1:
+            return F.softplus(super().forward(cells))
+        b, d, _ = cells.shape
+        return F.softplus(torch.flatten(super().forward(cells.view(b, d, *self.cells_hw)), 2))
+
+
+def density_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Density maps (N, kinds, P) against their targets: each cell's squared error summed
+    over the grid (where the objects are), plus each kind's count's smooth L1 (how many)."""
+    return ((pred - target) ** 2).sum(2).mean() + F.smooth_l1_loss(pred.sum(2), target.sum(2))
+
+
+def count_scores(got: np.ndarray, want: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per kind, the maps' sums `got` (N, kinds) against the counts `want` (N, kinds): the
+    mean count, the mean absolute error, and how often the rounded sum is the count, capped
+    as the count questions cap it ("3 or more") and exactly."""
+    out = {}
+    for j, kind in enumerate(DENSITY_KINDS):
+        g, w = got[:, j], np.rint(want[:, j])
+        r = np.rint(g)
+        n = len(g)
+        out[kind] = {"mean_listed": float(w.mean()) if n else 0.0,
+                     "mae": float(np.abs(g - w).mean()) if n else 0.0,
+                     "capped_right": float((np.minimum(r, 3) == np.minimum(w, 3)).mean())
+                     if n else 0.0,
+                     "exact_right": float((r == w).mean()) if n else 0.0}
     return out

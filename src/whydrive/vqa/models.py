@@ -205,21 +205,10 @@ class StrongVQA(nn.Module):
             self.count_proj = nn.Sequential(nn.Linear(2 * COUNT_MAPS, dim // 4), nn.ReLU())
             v_dim += dim // 4
         if cfg.object_density:
-            from whydrive.vqa.density import DENSITY_KINDS
+            from whydrive.vqa.density import DENSITY_KINDS, DensityHead
 
-            d = self.attention.v.out_channels
-            if cfg.density_kernel not in (1, 3):
-                raise ValueError(f"density_kernel is {cfg.density_kernel}, expected 1 or 3")
-            self.cells_hw = cfg.pointer_hw(grid_hw)
-            if cfg.density_kernel == 1:
-                self.density = nn.Sequential(nn.Conv1d(d, d // 2, 1), nn.ReLU(),
-                                             nn.Conv1d(d // 2, len(DENSITY_KINDS), 1))
-            else:
-                self.density = nn.Sequential(nn.Conv2d(d, 64, 3, padding=1), nn.ReLU(),
-                                             nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
-                                             nn.Conv2d(64, len(DENSITY_KINDS), 1))
-            # Start near nothing counted (softplus(-4) ~ 0.02 a cell, ~9 over 448 cells).
-            nn.init.constant_(self.density[-1].bias, -4.0)
+            self.density = DensityHead(self.attention.v.out_channels, cfg.density_kernel,
+                                       cfg.pointer_hw(grid_hw))
             self.density_proj = nn.Sequential(nn.Linear(2 * len(DENSITY_KINDS), dim // 4),
                                               nn.ReLU())
             v_dim += dim // 4
@@ -240,10 +229,7 @@ class StrongVQA(nn.Module):
     def density_map(self, cells: torch.Tensor) -> torch.Tensor:
         """`object_density`: the expected number of each `vqa.density.DENSITY_KINDS` kind in
         each cell (frames, kinds, P), from the cells' features (`attention.cells(grid)`)."""
-        if self.cfg.density_kernel == 1:
-            return F.softplus(self.density(cells))
-        b, d, _ = cells.shape
-        return F.softplus(torch.flatten(self.density(cells.view(b, d, *self.cells_hw)), 2))
+        return self.density(cells)
 
     def outputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """`logits` (B, answers); with grounding and the image also `ground` (B, P): the

@@ -212,7 +212,9 @@ def evaluate_scene(model_dir: str | Path, data: str | Path, split: str = "test",
                            if top else 0.0)
         row["split_majority"] = (Counter(i.answer for i in fam_items).most_common(1)[0][1]
                                  / len(fam_items))
-    if model.cfg.object_density and (data / "objects.json").is_file():
+    from whydrive.dataset.scene_build import OBJECTS_FILE
+
+    if model.cfg.object_density and (data / OBJECTS_FILE).is_file():
         res["density"] = density_scores(model, ckpt, data, items)
     if baselines:
         mcfg = from_dict(ModelConfig, ckpt["model_config"])
@@ -240,7 +242,7 @@ def density_scores(model, ckpt: dict, data: Path, items: list[Item]) -> dict:
     the sum rounded is the listed count, capped as the count questions cap it ("3 or
     more") and exactly. Tells the density head's counting from the answer head's reading
     of it."""
-    from whydrive.vqa.density import DENSITY_KINDS, read_objects
+    from whydrive.vqa.density import DENSITY_KINDS, count_scores, read_objects
 
     objects = read_objects(data)
     images = sorted({it.image for it in items if it.image in objects})
@@ -256,16 +258,7 @@ def density_scores(model, ckpt: dict, data: Path, items: list[Item]) -> dict:
     got = torch.cat(sums).numpy() if sums else np.zeros((0, len(DENSITY_KINDS)))
     want = np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
                      for im in images]).reshape(-1, len(DENSITY_KINDS))
-    out = {"frames": len(images)}
-    for j, kind in enumerate(DENSITY_KINDS):
-        r = np.rint(got[:, j])
-        out[kind] = {"mean_listed": float(want[:, j].mean()) if len(images) else 0.0,
-                     "mae": float(np.abs(got[:, j] - want[:, j]).mean()) if len(images)
-                     else 0.0,
-                     "capped_right": float((np.minimum(r, 3) == np.minimum(want[:, j], 3))
-                                           .mean()) if len(images) else 0.0,
-                     "exact_right": float((r == want[:, j]).mean()) if len(images) else 0.0}
-    return out
+    return {"frames": len(images), **count_scores(got, want)}
 
 
 def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarray,

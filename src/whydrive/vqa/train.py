@@ -148,14 +148,13 @@ class Batcher:
             batch["ground_target"] = torch.from_numpy(np.stack([(t or zero)[0] for t in ts]))
             batch["box_target"] = torch.from_numpy(np.stack([(t or zero)[1] for t in ts]))
         if self.cfg.object_density and self.objects is not None and self.geometry is not None:
+            from whydrive.vqa.density import DENSITY_KINDS
+
             ds = [self._density_target(k) for k in grid_images]
-            blank = next((d for d in ds if d is not None), None)
-            if blank is not None:
-                blank = np.zeros_like(blank)
-                batch["has_density"] = torch.tensor([d is not None for d in ds],
-                                                    dtype=torch.float32)
-                batch["density_target"] = torch.from_numpy(
-                    np.stack([blank if d is None else d for d in ds]))
+            blank = np.zeros((len(DENSITY_KINDS), np.prod(self.geometry.grid_hw)), np.float32)
+            batch["has_density"] = torch.tensor([d is not None for d in ds], dtype=torch.float32)
+            batch["density_target"] = torch.from_numpy(
+                np.stack([blank if d is None else d for d in ds]))
         return batch
 
     def _density_target(self, key: str) -> np.ndarray | None:
@@ -234,14 +233,14 @@ def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
     the box's cell shares, the box regression (smooth L1) in every cell the box covers and
     the objectness (whether the answer is about an object); with object density also the
     density maps' (`_density_loss`)."""
-    dense = "has_density" in b
-    if not ((model.cfg.grounding and "has_box" in b) or dense) or not model.cfg.use_image:
+    grounded = model.cfg.grounding and "has_box" in b
+    if not model.cfg.use_image or not (grounded or "has_density" in b):
         return F.cross_entropy(model(b), b["target"], ignore_index=-100)
     out = model.outputs(b)
     loss = F.cross_entropy(out["logits"], b["target"], ignore_index=-100)
-    if "density" in out:
+    if "has_density" in b:
         loss = loss + tcfg.density_weight * _density_loss(out["density"], b)
-    if not (model.cfg.grounding and "has_box" in b):
+    if not grounded:
         return loss
     loss = loss + tcfg.objectness_weight * F.binary_cross_entropy_with_logits(
         out["objectness"], b["has_box"])
@@ -257,16 +256,11 @@ def _loss(model: nn.Module, b: dict, tcfg: TrainConfig) -> torch.Tensor:
 
 
 def _density_loss(density: torch.Tensor, b: dict) -> torch.Tensor:
-    """The density maps against their targets, over the grids with objects listed: each
-    cell's squared error summed over the grid (where the objects are), plus each kind's
-    count's smooth L1 (how many)."""
+    """`vqa.density.density_loss` over the grids with objects listed."""
+    from whydrive.vqa.density import density_loss
+
     m = b["has_density"] > 0
-    if not m.any():
-        return density.sum() * 0.0
-    d, t = density[m], b["density_target"][m]
-    cells = ((d - t) ** 2).sum(2).mean()
-    counts = F.smooth_l1_loss(d.sum(2), t.sum(2))
-    return cells + counts
+    return density_loss(density[m], b["density_target"][m]) if m.any() else density.sum() * 0.0
 
 
 def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: list[Example],

@@ -143,7 +143,7 @@ def test_augmented_frames_are_cached_per_variant_and_drawn_alike_for_frame_and_p
 
     frame = "images/town01/c0_s0_f1.jpg"
     key = augment_key(2, frame, "mirror:" + frame, crop=False)
-    assert parse_key(key) == (2, False, frame, "mirror:" + frame)
+    assert parse_key(key) == (2, False, frame, "mirror:" + frame, "basic")
     assert parse_key(frame) is None and parse_key("mirror:" + frame) is None
     a, b = Draw.of(1, frame), Draw.of(1, frame)
     assert a == b and Draw.of(2, frame) != a and Draw.of(1, frame, crop=False).crop == (
@@ -169,6 +169,53 @@ def test_augmented_frames_are_cached_per_variant_and_drawn_alike_for_frame_and_p
         out.astype(float).mean() / img.astype(float).mean(), rtol=0.1)
     with pytest.raises(ValueError, match="augment"):
         train_vqa(tiny_dataset, "", mcfg, TrainConfig(augment=-1), progress=False, save=False)
+
+
+def test_strong_augmentation_keeps_basic_draws_and_adds_haze_balance_and_noise(
+        tiny_dataset):
+    """The strong style's keys parse back with their style; its jitter, window, blur and
+    JPEG are basic's for the same (variant, frame), so the two styles differ only by what
+    strong adds; a hazed frame loses contrast; training with it caches strong frames."""
+    from dataclasses import replace
+
+    from whydrive.vqa.augment import Draw, augment_key, parse_key
+    from whydrive.vqa.data import FeatureCache
+    from whydrive.vqa.onnx_encoder import make_runtime_image_encoder
+    from whydrive.vqa.recipes import TrainConfig, config_for
+    from whydrive.vqa.train import train_vqa
+
+    frame = "images/town01/c0_s0_f1.jpg"
+    key = augment_key(3, frame, frame, crop=False, style="strong")
+    assert parse_key(key) == (3, False, frame, frame, "strong")
+    assert parse_key(augment_key(3, frame, frame)).style == "basic"
+    assert augment_key(3, frame, frame) != augment_key(3, frame, frame, style="strong")
+    with pytest.raises(ValueError, match="style"):
+        augment_key(1, frame, frame, style="wild")
+    for v in range(1, 9):
+        b, s = Draw.of(v, frame), Draw.of(v, frame, style="strong")
+        assert (b.brightness, b.contrast, b.saturation, b.crop, b.blur_px, b.jpeg_quality) == (
+            s.brightness, s.contrast, s.saturation, s.crop, s.blur_px, s.jpeg_quality)
+        assert b.haze == 0 and b.gains == (1.0, 1.0, 1.0) and b.noise_sd == 0
+        assert min(s.gains) >= 0.9 and max(s.gains) <= 1.1 and 0 <= s.haze <= 0.4
+    img = np.asarray(Image.open(tiny_dataset / frame).convert("RGB"))
+    plain = Draw(1.0, 1.0, 1.0, (0.0, 0.0, 1.0, 1.0), 0.0, None)
+    assert np.array_equal(plain.apply(img), img)
+    hazed = replace(plain, haze=0.4, haze_rgb=(200.0, 200.0, 200.0)).apply(img)
+    assert hazed.astype(float).std() < 0.7 * img.astype(float).std()
+    noisy = replace(plain, noise_sd=5.0, noise_seed=1)
+    assert np.array_equal(noisy.apply(img), noisy.apply(img))
+    assert 3 < np.abs(noisy.apply(img).astype(float) - img).mean() < 6
+    mcfg = config_for("strong", input_hw=(64, 96))
+    ckpt = train_vqa(tiny_dataset, "", mcfg, TrainConfig(
+        epochs=1, members=1, seed=0, augment=1, augment_style="strong"), progress=False,
+        save=False)
+    assert ckpt["train_config"]["augment_style"] == "strong"
+    cache = FeatureCache(tiny_dataset, make_runtime_image_encoder(
+        mcfg.image_encoder, mcfg.input_hw, mcfg.vgg_weights, mcfg.crop_top))
+    assert any(k.startswith("augs1:") for k in cache.keys)
+    with pytest.raises(ValueError, match="augment_style"):
+        train_vqa(tiny_dataset, "", mcfg, TrainConfig(augment=1, augment_style="wild"),
+                  progress=False, save=False)
 
 
 def test_two_processes_filling_one_feature_cache_keep_each_others_chunks(tiny_dataset,

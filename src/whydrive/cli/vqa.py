@@ -78,6 +78,9 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
               augment: int = typer.Option(0, "--augment", help="augmented versions of each "
                                           "training frame (colour jitter, crop, blur, JPEG), "
                                           "one drawn per frame and epoch"),
+              augment_style: str = typer.Option(None, "--augment-style", help="with "
+                                                "--augment: basic (default) or strong "
+                                                "(also haze, white balance, gamma, noise)"),
               count_cells: bool = typer.Option(False, "--count-cells", help="strong: add the "
                                                "counting pathway (sigmoid scores per grid "
                                                "cell, summed)"),
@@ -103,6 +106,13 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     if members is not None:
         _at_least("--members", members, 1)
     _at_least("--augment", augment, 0)
+    if augment_style is not None:
+        from whydrive.vqa.augment import STYLES
+
+        _choice("--augment-style", augment_style, STYLES)
+        if not augment:
+            _fail("--augment-style needs --augment N (N of 1 or more): without augmented "
+                  "frames there is nothing to style")
     if lr is not None and not 0 < lr <= 1:
         _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
     if patience is not None:
@@ -201,7 +211,8 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
             tcfg = train_config_for(model, data, split=split, seed=seed, epochs=epochs,
                                     members=members, lr=lr, patience=patience,
                                     select=select, image_swap=image_swap,
-                                    point_weight=point_weight, augment=augment)
+                                    point_weight=point_weight, augment=augment,
+                                    augment_style=augment_style)
             if init is not None:
                 tcfg = replace(tcfg, init=str(init))
             ckpt = train_vqa(data, out, mcfg or config_for(model, data, **kw), tcfg)

@@ -1,5 +1,8 @@
 """Training-time augmentation of the frames a VQA model learns from (issue 18): colour
-jitter, a crop, blur and JPEG, each drawn per (variant, frame).
+jitter, a crop, blur and JPEG, each drawn per (variant, frame). The `strong` style adds
+what a real camera does that the renderer does not: haze toward a pale sky (CARLA's
+frames are low in contrast), a white balance off by up to a tenth per channel, a gamma
+and sensor noise.
 
 The encoders are frozen and their features cached (`whydrive.vqa.data.FeatureCache`), so
 an augmented frame is a cache entry of its own, keyed `aug<j>:<frame>|<image>`: variant j of
@@ -14,33 +17,51 @@ from __future__ import annotations
 import io
 import zlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from PIL import Image, ImageFilter
 
 PREFIX = "aug"
+STYLES = ("basic", "strong")
+"""`basic`: colour jitter, crop, blur, JPEG. `strong`: those (the same draws) and haze,
+white balance, gamma and noise."""
 
 
-def augment_key(variant: int, frame: str, image: str, crop: bool = True) -> str:
+class AugKey(NamedTuple):
+    variant: int
+    crop: bool
+    frame: str
+    image: str
+    style: str = "basic"
+
+
+def augment_key(variant: int, frame: str, image: str, crop: bool = True,
+                style: str = "basic") -> str:
     """The cache key of `image` under variant `variant` (>= 1) of `frame`'s draw; without
     `crop` (models that point at boxes in the frame) the window stays the whole frame."""
     if variant < 1:
         raise ValueError(f"augmentation variant must be 1 or more, got {variant}")
-    return f"{PREFIX}{variant}{'' if crop else 'n'}:{frame}|{image}"
+    if style not in STYLES:
+        raise ValueError(f"augmentation style is {style!r}, expected one of {STYLES}")
+    tag = "s" if style == "strong" else ""
+    return f"{PREFIX}{tag}{variant}{'' if crop else 'n'}:{frame}|{image}"
 
 
-def parse_key(key: str) -> tuple[int, bool, str, str] | None:
-    """(variant, crop, frame, image) of an augmented key, None for any other key."""
+def parse_key(key: str) -> AugKey | None:
+    """(variant, crop, frame, image, style) of an augmented key, None for any other key."""
     if not key.startswith(PREFIX):
         return None
     head, _, rest = key.partition(":")
     frame, sep, image = rest.partition("|")
     tag = head[len(PREFIX):]
+    style = "strong" if tag.startswith("s") else "basic"
+    tag = tag.removeprefix("s")
     crop = not tag.endswith("n")
     tag = tag if crop else tag[:-1]
     if not tag.isdigit() or not sep:
         return None
-    return int(tag), crop, frame, image
+    return AugKey(int(tag), crop, frame, image, style)
 
 
 @dataclass(frozen=True)
@@ -54,9 +75,18 @@ class Draw:
     """Left, top, right, bottom of the kept window, as fractions of the frame."""
     blur_px: float
     jpeg_quality: int | None
+    haze: float = 0.0
+    """Share of each pixel replaced by `haze_rgb` (airlight), 0 to 0.4."""
+    haze_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gains: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """White balance: each channel's gain."""
+    gamma: float = 1.0
+    noise_sd: float = 0.0
+    """Sensor noise, in 8-bit levels (drawn from `noise_seed`)."""
+    noise_seed: int = 0
 
     @classmethod
-    def of(cls, variant: int, frame: str, crop: bool = True) -> Draw:
+    def of(cls, variant: int, frame: str, crop: bool = True, style: str = "basic") -> Draw:
         rng = np.random.default_rng([zlib.crc32(frame.encode()), variant])
         b, c, s = (float(v) for v in rng.uniform([0.65, 0.7, 0.5], [1.35, 1.3, 1.5]))
         if crop:
@@ -68,7 +98,18 @@ class Draw:
             window = (0.0, 0.0, 1.0, 1.0)
         blur = float(rng.uniform(0.5, 1.8)) if rng.uniform() < 0.3 else 0.0
         jpeg = int(rng.integers(30, 91)) if rng.uniform() < 0.3 else None
-        return cls(b, c, s, window, blur, jpeg)
+        if style == "basic":
+            return cls(b, c, s, window, blur, jpeg)
+        # The strong style's own draws come after basic's, so its jitter, window, blur
+        # and JPEG are basic's for the same (variant, frame).
+        haze = float(rng.uniform(0.05, 0.4)) if rng.uniform() < 0.5 else 0.0
+        airlight = rng.uniform(170.0, 235.0) + rng.uniform(-8.0, 8.0, 3)
+        gains = rng.uniform(0.9, 1.1, 3)
+        gamma = float(np.exp(rng.uniform(np.log(0.75), np.log(1.35))))
+        noise = float(rng.uniform(2.0, 7.0)) if rng.uniform() < 0.4 else 0.0
+        return cls(b, c, s, window, blur, jpeg, haze,
+                   tuple(float(v) for v in airlight), tuple(float(v) for v in gains),
+                   gamma, noise, int(rng.integers(2**31)))
 
     def apply(self, image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
@@ -78,6 +119,12 @@ class Draw:
         f = (f - mean) * self.contrast + mean
         grey = f.mean(axis=2, keepdims=True)
         f = (f - grey) * self.saturation + grey
+        if self.gains != (1.0, 1.0, 1.0):
+            f = f * np.asarray(self.gains, np.float32)
+        if self.gamma != 1.0:
+            f = 255.0 * (np.clip(f, 0, 255) / 255.0) ** self.gamma
+        if self.haze > 0:
+            f = f * (1.0 - self.haze) + np.asarray(self.haze_rgb, np.float32) * self.haze
         im = Image.fromarray(np.clip(np.rint(f), 0, 255).astype(np.uint8))
         if self.crop != (0.0, 0.0, 1.0, 1.0):
             x0, y0, x1, y1 = self.crop
@@ -85,6 +132,10 @@ class Draw:
                            box=(x0 * w, y0 * h, x1 * w, y1 * h))
         if self.blur_px > 0:
             im = im.filter(ImageFilter.GaussianBlur(self.blur_px))
+        if self.noise_sd > 0:
+            rng = np.random.default_rng(self.noise_seed)
+            n = np.asarray(im, np.float32) + rng.normal(0.0, self.noise_sd, (h, w, 1))
+            im = Image.fromarray(np.clip(np.rint(n), 0, 255).astype(np.uint8))
         if self.jpeg_quality is not None:
             buf = io.BytesIO()
             im.save(buf, format="JPEG", quality=self.jpeg_quality)

@@ -212,8 +212,8 @@ class FeatureCache:
 
         aug = parse_key(key)
         if aug is not None:
-            variant, crop, frame, image = aug
-            return Draw.of(variant, frame, crop).apply(self.load(image))
+            return Draw.of(aug.variant, aug.frame, aug.crop, aug.style).apply(
+                self.load(aug.image))
         img = load_rgb(self.root / key.removeprefix("mirror:"))
         return np.ascontiguousarray(img[:, ::-1]) if key.startswith("mirror:") else img
 

@@ -64,6 +64,9 @@ class TrainConfig:
     """Augmented versions of each training frame (`whydrive.vqa.augment`: colour jitter,
     a crop unless the model points at boxes, blur, JPEG), each cached like a frame;
     training draws the frame or one of them per frame and epoch. 0: none."""
+    augment_style: str = "basic"
+    """`basic` (colour jitter, crop, blur, JPEG) or `strong` (those and haze, white balance,
+    gamma, sensor noise; `whydrive.vqa.augment.STYLES`)."""
     init: str | None = None
     """A checkpoint directory to start from (fine-tuning, e.g. a model trained on whydrive's
     frames then on CARLA's): member k starts from its member k (mod its count). It must be

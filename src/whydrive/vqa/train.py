@@ -76,14 +76,14 @@ class Example:
     mirrored: bool = False
 
 
-def augmented(e: Example, variant: int, crop: bool) -> Example:
+def augmented(e: Example, variant: int, crop: bool, style: str = "basic") -> Example:
     """`e` with its frame and previous frame under augmentation `variant` (0: `e`)."""
     if variant == 0:
         return e
     from whydrive.vqa.augment import augment_key
 
-    return replace(e, image=augment_key(variant, e.image, e.image, crop),
-                   prev=augment_key(variant, e.image, e.prev, crop))
+    return replace(e, image=augment_key(variant, e.image, e.image, crop, style),
+                   prev=augment_key(variant, e.image, e.prev, crop, style))
 
 
 def examples(items: list[Item], mirror: bool) -> list[Example]:
@@ -315,7 +315,8 @@ def _fit(model: nn.Module, batcher: Batcher, train_ex: list[Example], val_ex: li
         for i in range(0, len(order), tcfg.batch_size):
             exs = [train_ex[k] for k in order[i:i + tcfg.batch_size]]
             if version is not None:
-                exs = [augmented(e, version[e.image], crop) for e in exs]
+                exs = [augmented(e, version[e.image], crop, tcfg.augment_style)
+                       for e in exs]
             b = batcher(exs, by_frame=tcfg.group_by_frame)
             if tcfg.image_swap > 0:
                 _swap_images(b, tcfg.image_swap)
@@ -361,6 +362,11 @@ def train_vqa(data: str | Path, out: str | Path, mcfg: ModelConfig, tcfg: TrainC
         raise ValueError(f"select is {tcfg.select!r}, expected one of {SELECT_SCORES}")
     if not isinstance(tcfg.augment, int) or tcfg.augment < 0:
         raise ValueError(f"augment is {tcfg.augment!r}, expected a whole number of 0 or more")
+    from whydrive.vqa.augment import STYLES
+
+    if tcfg.augment_style not in STYLES:
+        raise ValueError(f"augment_style is {tcfg.augment_style!r}, expected one of "
+                         f"{', '.join(STYLES)}")
     return _train_vqa(Path(data), Path(out), mcfg, tcfg, progress, save)
 
 
@@ -389,7 +395,7 @@ def _train_vqa(data: Path, out: Path, mcfg: ModelConfig, tcfg: TrainConfig, prog
         need |= {e.prev for e in train_ex + val_ex}
     for v in range(1, tcfg.augment + 1):
         for e in train_ex:
-            a = augmented(e, v, not mcfg.grounding)
+            a = augmented(e, v, not mcfg.grounding, tcfg.augment_style)
             need.add(a.image)
             if mcfg.reads_prev_frame:
                 need.add(a.prev)

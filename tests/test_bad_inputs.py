@@ -471,6 +471,13 @@ ROWS: list[tuple[str, list[str], str | tuple[str, ...]]] = [
                                "--out", f"{G}/cv"], ("ds-empty/train.csv", "no rows")),
     ("crossval-model-kind", ["vqa", "crossval", "--data", DS, "--model", "huge", "--out",
                              f"{G}/cv"], "--model"),
+    ("crossval-augment-style-alone", ["vqa", "crossval", "--data", DS, "--split", "train",
+                                      "--augment-style", "strong", "--out", f"{G}/cv"],
+     ("--augment-style", "--augment N")),
+    ("crossval-epochs-0", ["vqa", "crossval", "--data", DS, "--split", "train", "--epochs",
+                           "0", "--out", f"{G}/cv"], "--epochs"),
+    ("crossval-lr-zero", ["vqa", "crossval", "--data", DS, "--split", "train", "--lr", "0",
+                          "--out", f"{G}/cv"], "--lr"),
     # vqa faithfulness
     ("faith-every-0", ["vqa", "faithfulness", "--model", MODEL, "--drives", DRIVE, "--every",
                        "0", "--out", f"{G}/faith"], "--every"),

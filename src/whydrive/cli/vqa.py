@@ -105,14 +105,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
         _at_least("--epochs", epochs, 1)
     if members is not None:
         _at_least("--members", members, 1)
-    _at_least("--augment", augment, 0)
-    if augment_style is not None:
-        from whydrive.vqa.augment import STYLES
-
-        _choice("--augment-style", augment_style, STYLES)
-        if not augment:
-            _fail("--augment-style needs --augment N (N of 1 or more): without augmented "
-                  "frames there is nothing to style")
+    _check_augment(augment, augment_style)
     if lr is not None and not 0 < lr <= 1:
         _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
     if patience is not None:
@@ -237,6 +230,17 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                            "temperature": ckpt["temperature"]}))
 
 
+def _check_augment(augment: int, style: str | None) -> None:
+    _at_least("--augment", augment, 0)
+    if style is not None:
+        from whydrive.vqa.augment import STYLES
+
+        _choice("--augment-style", style, STYLES)
+        if not augment:
+            _fail("--augment-style needs --augment N (N of 1 or more): without augmented "
+                  "frames there is nothing to style")
+
+
 @vqa_app.command("crossval")
 def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset directory"),
                  model: str = typer.Option("strong", "--model", help="paper or strong"),
@@ -247,12 +251,25 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
                  init: Path = typer.Option(None, "--init",
                                            help="a checkpoint to fine-tune in every fold "
                                                 "(its model config is used)"),
+                 epochs: int = typer.Option(None, "--epochs", help="most epochs per fold "
+                                            "(default: the model's)"),
+                 lr: float = typer.Option(None, "--lr", help="Adam learning rate (default: "
+                                          "the model's)"),
+                 augment: int = typer.Option(0, "--augment", help="augmented versions of "
+                                             "each training frame, as for vqa train"),
+                 augment_style: str = typer.Option(None, "--augment-style",
+                                                   help="with --augment: basic or strong"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """K-fold cross-validation by segment (e.g. on the imported VQA-AD frames); with --init,
     each fold fine-tunes that model (e.g. one trained on whydrive's frames)."""
     _choice("--model", model, MODEL_KINDS)
     _at_least("--folds", folds, 2)
     _seed(seed)
+    if epochs is not None:
+        _at_least("--epochs", epochs, 1)
+    if lr is not None and not 0 < lr <= 1:
+        _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
+    _check_augment(augment, augment_style)
     rows = _split_rows(data, split)
     segments: dict[str, set[str]] = {}
     for r in rows:
@@ -274,7 +291,8 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
     from whydrive.vqa.crossval import cross_validate
     from whydrive.vqa.recipes import config_for, train_config_for
 
-    tcfg = train_config_for(model, data, seed=seed)
+    tcfg = train_config_for(model, data, seed=seed, epochs=epochs, lr=lr, augment=augment,
+                            augment_style=augment_style)
     if init is not None:
         tcfg = replace(tcfg, init=str(init))
     with _removed_on_failure(out):

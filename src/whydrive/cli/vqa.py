@@ -259,6 +259,9 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
                                              "each training frame, as for vqa train"),
                  augment_style: str = typer.Option(None, "--augment-style",
                                                    help="with --augment: basic or strong"),
+                 baselines: bool = typer.Option(True, "--baselines/--no-baselines",
+                                                help="also train each fold's question-only "
+                                                     "baseline"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """K-fold cross-validation by segment (e.g. on the imported VQA-AD frames); with --init,
     each fold fine-tunes that model (e.g. one trained on whydrive's frames)."""
@@ -298,7 +301,7 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
     with _removed_on_failure(out):
         try:
             res = cross_validate(data, out, mcfg or config_for(model), tcfg, split=split,
-                                 folds=folds, progress=not as_json)
+                                 folds=folds, baselines=baselines, progress=not as_json)
         except ValueError as e:
             _fail(str(e))
     typer.echo(json.dumps({k: v for k, v in res.items() if k != "per_fold"} if not as_json

@@ -218,6 +218,29 @@ def test_strong_augmentation_keeps_basic_draws_and_adds_haze_balance_and_noise(
                   progress=False, save=False)
 
 
+def test_colour_jitter_as_one_product_matches_jitter_step_by_step(tiny_dataset):
+    """`Draw.apply`'s 3x3 product is brightness, then contrast about the frame's mean,
+    then saturation about each pixel's grey, as three steps in float would give them: at
+    most one level apart (rounding at .5), on almost no values."""
+    from dataclasses import replace
+
+    from whydrive.vqa.augment import Draw
+
+    img = np.asarray(Image.open(tiny_dataset / "images/town01/c0_s0_f1.jpg").convert("RGB"))
+    differ = 0
+    for v in range(1, 11):
+        d = replace(Draw.of(v, "frame"), crop=(0.0, 0.0, 1.0, 1.0), blur_px=0.0,
+                    jpeg_quality=None)
+        f = img.astype(np.float64) * d.brightness
+        f = (f - f.mean()) * d.contrast + f.mean()
+        grey = f.mean(axis=2, keepdims=True)
+        want = np.clip(np.rint((f - grey) * d.saturation + grey), 0, 255)
+        diff = np.abs(d.apply(img).astype(float) - want)
+        assert diff.max() <= 1
+        differ += int((diff > 0).sum())
+    assert differ < 1e-3 * 10 * img.size
+
+
 def test_two_processes_filling_one_feature_cache_keep_each_others_chunks(tiny_dataset,
                                                                          tmp_path):
     """Two caches opened on the same directory before either writes (two evaluations side

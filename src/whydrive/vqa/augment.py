@@ -111,21 +111,30 @@ class Draw:
                    tuple(float(v) for v in airlight), tuple(float(v) for v in gains),
                    gamma, noise, int(rng.integers(2**31)))
 
+    def channel_tables(self) -> np.ndarray:
+        """(3, 256) uint8: each channel's level after white balance, gamma and haze."""
+        v = np.arange(256, dtype=np.float64)[None, :] * np.asarray(self.gains)[:, None]
+        v = 255.0 * (np.clip(v, 0, 255) / 255.0) ** self.gamma
+        v = v * (1.0 - self.haze) + np.asarray(self.haze_rgb)[:, None] * self.haze
+        return np.clip(np.rint(v), 0, 255).astype(np.uint8)
+
     def apply(self, image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
-        f = image.astype(np.float32)
-        f = f * self.brightness
-        mean = f.mean()
-        f = (f - mean) * self.contrast + mean
-        grey = f.mean(axis=2, keepdims=True)
-        f = (f - grey) * self.saturation + grey
-        if self.gains != (1.0, 1.0, 1.0):
-            f = f * np.asarray(self.gains, np.float32)
-        if self.gamma != 1.0:
-            f = 255.0 * (np.clip(f, 0, 255) / 255.0) ** self.gamma
-        if self.haze > 0:
-            f = f * (1.0 - self.haze) + np.asarray(self.haze_rgb, np.float32) * self.haze
-        im = Image.fromarray(np.clip(np.rint(f), 0, 255).astype(np.uint8))
+        # Brightness b, contrast c about the frame's mean and saturation s about each
+        # pixel's grey are linear: s c b x + (1 - s) c b grey(x) + (1 - c) b mean, one
+        # 3x3 product instead of a dozen passes over the frame.
+        b, c, s = self.brightness, self.contrast, self.saturation
+        x = image.reshape(-1, 3).astype(np.float32)
+        m = np.full((3, 3), (1.0 - s) * c * b / 3.0, np.float32)
+        m[np.diag_indices(3)] += s * c * b
+        f = x @ m + np.float32((1.0 - c) * b * float(image.mean()))
+        u8 = np.clip(np.rint(f), 0, 255).astype(np.uint8).reshape(h, w, 3)
+        if (self.gains, self.gamma, self.haze) != ((1.0, 1.0, 1.0), 1.0, 0.0):
+            # White balance, gamma and haze act on each channel's level alone: one lookup
+            # table per channel instead of three passes over the frame in float.
+            lut = self.channel_tables()
+            u8 = np.stack([lut[c][u8[..., c]] for c in range(3)], axis=2)
+        im = Image.fromarray(u8)
         if self.crop != (0.0, 0.0, 1.0, 1.0):
             x0, y0, x1, y1 = self.crop
             im = im.resize((w, h), Image.Resampling.BILINEAR,
@@ -134,8 +143,9 @@ class Draw:
             im = im.filter(ImageFilter.GaussianBlur(self.blur_px))
         if self.noise_sd > 0:
             rng = np.random.default_rng(self.noise_seed)
-            n = np.asarray(im, np.float32) + rng.normal(0.0, self.noise_sd, (h, w, 1))
-            im = Image.fromarray(np.clip(np.rint(n), 0, 255).astype(np.uint8))
+            n = rng.standard_normal((h, w, 1), dtype=np.float32) * self.noise_sd
+            n = np.asarray(im, np.int16) + np.rint(n).astype(np.int16)
+            im = Image.fromarray(np.clip(n, 0, 255).astype(np.uint8))
         if self.jpeg_quality is not None:
             buf = io.BytesIO()
             im.save(buf, format="JPEG", quality=self.jpeg_quality)

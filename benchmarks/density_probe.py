@@ -26,11 +26,11 @@ import torch
 
 from whydrive.vqa.checkpoint import load_checkpoint
 from whydrive.vqa.density import (
-    DENSITY_KINDS,
     DensityHead,
     count_scores,
     density_loss,
     density_target,
+    listed_counts,
     read_objects,
 )
 from whydrive.vqa.evaluate import batcher_for
@@ -108,9 +108,7 @@ def main() -> None:
         images = frames(args.data, split, objects, n, args.seed)
         with torch.no_grad():
             sums = model.density_map(cells(images)).sum(2).numpy()
-        want = np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
-                         for im in images])
-        res[split] = {"frames": len(images), **count_scores(sums, want)}
+        res[split] = {"frames": len(images), **count_scores(sums, listed_counts(objects, images))}
     if args.probe_epochs:
         t0 = time.monotonic()
         tr = frames(args.data, "train", objects, args.probe_frames, args.seed)

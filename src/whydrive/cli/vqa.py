@@ -106,8 +106,7 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
     if members is not None:
         _at_least("--members", members, 1)
     _check_augment(augment, augment_style)
-    if lr is not None and not 0 < lr <= 1:
-        _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
+    _check_lr(lr)
     if patience is not None:
         _at_least("--patience", patience, 0)
     if select is not None:
@@ -230,6 +229,11 @@ def vqa_train(data: Path = typer.Option(..., "--data", help="dataset directory")
                            "temperature": ckpt["temperature"]}))
 
 
+def _check_lr(lr: float | None) -> None:
+    if lr is not None and not 0 < lr <= 1:
+        _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
+
+
 def _check_augment(augment: int, style: str | None) -> None:
     _at_least("--augment", augment, 0)
     if style is not None:
@@ -270,8 +274,7 @@ def vqa_crossval(data: Path = typer.Option(..., "--data", help="dataset director
     _seed(seed)
     if epochs is not None:
         _at_least("--epochs", epochs, 1)
-    if lr is not None and not 0 < lr <= 1:
-        _fail(f"--lr is {lr}, expected a learning rate above 0 and at most 1")
+    _check_lr(lr)
     _check_augment(augment, augment_style)
     rows = _split_rows(data, split)
     segments: dict[str, set[str]] = {}

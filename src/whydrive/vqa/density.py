@@ -85,6 +85,13 @@ def density_target(objects: list[tuple[int, Box]], geometry: GridGeometry,
     return out
 
 
+def listed_counts(objects: dict[str, list[tuple[int, Box]]], images: list[str]) -> np.ndarray:
+    """(len(images), kinds): how many objects of each `DENSITY_KINDS` kind `objects`
+    (`read_objects`) lists for each image."""
+    return np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
+                     for im in images]).reshape(-1, len(DENSITY_KINDS))
+
+
 class DensityHead(nn.Sequential):
     """The density maps from cells' features (B, D, P) -> (B, kinds, P), each cell's
     expected number of each `DENSITY_KINDS` kind (softplus). Kernel 1: two 1x1 layers, each

@@ -242,7 +242,7 @@ def density_scores(model, ckpt: dict, data: Path, items: list[Item]) -> dict:
     the sum rounded is the listed count, capped as the count questions cap it ("3 or
     more") and exactly. Tells the density head's counting from the answer head's reading
     of it."""
-    from whydrive.vqa.density import DENSITY_KINDS, count_scores, read_objects
+    from whydrive.vqa.density import DENSITY_KINDS, count_scores, listed_counts, read_objects
 
     objects = read_objects(data)
     images = sorted({it.image for it in items if it.image in objects})
@@ -256,9 +256,7 @@ def density_scores(model, ckpt: dict, data: Path, items: list[Item]) -> dict:
             sums.append(torch.stack([m.density_map(m.attention.cells(grid)).sum(2)
                                      for m in members]).mean(0))
     got = torch.cat(sums).numpy() if sums else np.zeros((0, len(DENSITY_KINDS)))
-    want = np.array([[sum(k == j for k, _ in objects[im]) for j in range(len(DENSITY_KINDS))]
-                     for im in images]).reshape(-1, len(DENSITY_KINDS))
-    return {"frames": len(images), **count_scores(got, want)}
+    return {"frames": len(images), **count_scores(got, listed_counts(objects, images))}
 
 
 def write_scene_report(out: Path, res: dict, items: list[Item], probs: np.ndarray,

@@ -14,7 +14,7 @@ import time
 from whydrive.agent.evaluate import evaluate_driver
 from whydrive.agent.expert import expert_policy
 from whydrive.config import EnvConfig
-from whydrive.world.traffic import PRESETS
+from whydrive.world.traffic.config import PRESETS
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()

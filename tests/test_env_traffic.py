@@ -23,7 +23,7 @@ from whydrive.config import EnvConfig, from_dict, to_dict
 from whydrive.env.hazards import HAZARD_ABSENT, HAZARD_FEATURES, N_HAZARD
 from whydrive.env.town_env import TownDriveEnv
 from whydrive.world.route import Route
-from whydrive.world.traffic import TrafficConfig
+from whydrive.world.traffic.config import TrafficConfig
 
 STATE = 33  # the paper's state: (v, d, phi) and 15 waypoints
 LIGHTS = TrafficConfig(lights=True)

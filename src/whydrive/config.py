@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 if TYPE_CHECKING:
-    from whydrive.world.traffic import TrafficConfig
+    from whydrive.world.traffic.config import TrafficConfig
 
 T = TypeVar("T")
 
@@ -75,7 +75,7 @@ class EnvConfig:
     camera_appearance: str = "noon"
     traffic: str | TrafficConfig = "none"
     """Traffic in the town: a preset name ("none", "light", "busy") or a
-    `whydrive.world.traffic.TrafficConfig`. "none" is today's static town, bit for bit;
+    `whydrive.world.traffic.config.TrafficConfig`. "none" is today's static town, bit for bit;
     anything else adds the hazard features to the observation (`whydrive.env.hazards`) and
     the rules below."""
     traffic_backend: str = "auto"
@@ -104,13 +104,13 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if isinstance(self.traffic, dict):
             # A config read back from JSON: the TrafficConfig's fields.
-            from whydrive.world.traffic import TrafficConfig
+            from whydrive.world.traffic.config import TrafficConfig
 
             object.__setattr__(self, "traffic", from_dict(TrafficConfig, self.traffic,
                                                           where="EnvConfig.traffic"))
         elif isinstance(self.traffic, str):
             if self.traffic != "none":
-                from whydrive.world.traffic import TrafficConfig
+                from whydrive.world.traffic.config import TrafficConfig
 
                 try:
                     TrafficConfig.preset(self.traffic)
@@ -127,7 +127,7 @@ class EnvConfig:
     @property
     def traffic_config(self) -> TrafficConfig:
         """`traffic` as a TrafficConfig (preset names resolved)."""
-        from whydrive.world.traffic import TrafficConfig
+        from whydrive.world.traffic.config import TrafficConfig
 
         if isinstance(self.traffic, str):
             return TrafficConfig.preset(self.traffic)
@@ -142,6 +142,6 @@ class EnvConfig:
 
 
 def _is_traffic_config(value: Any) -> bool:
-    from whydrive.world.traffic import TrafficConfig
+    from whydrive.world.traffic.config import TrafficConfig
 
     return isinstance(value, TrafficConfig)

@@ -89,7 +89,7 @@ def sim_steps_per_s(town: str = "town01", steps: int = 30_000, runs: int = 5,
            "traffic": traffic, "resets_per_run": resets,
            "load_average_1min": round(os.getloadavg()[0], 2)}
     if traffic != "none":
-        from whydrive.world.traffic import TrafficConfig
+        from whydrive.world.traffic.config import TrafficConfig
 
         cfg = TrafficConfig.preset(traffic)
         out["actors"] = {"cars": cfg.cars, "parked_cars": cfg.parked_cars,

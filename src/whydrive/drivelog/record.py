@@ -68,7 +68,7 @@ class DriveConfig:
     route_min_m: float = 200.0
     route_max_m: float = 2000.0
     traffic: str = "none"
-    """none, light or busy (`whydrive.world.traffic.PRESETS`): with traffic each frame's row
+    """none, light or busy (`whydrive.world.traffic.config.PRESETS`): with traffic each frame's row
     adds the lights, hazards and rules, every frame gets its actors table, and the frames
     whose longitudinal action needs a reason get their causes (`whydrive.agent.causes`)."""
     far_signals: bool = False
@@ -115,7 +115,7 @@ def agent_path(model: str) -> Path:
 
 
 def _env_config(cfg: DriveConfig) -> EnvConfig:
-    from whydrive.world.traffic import traffic_of
+    from whydrive.world.traffic.config import traffic_of
 
     return EnvConfig(route_min_m=cfg.route_min_m, route_max_m=cfg.route_max_m,
                      traffic=traffic_of(cfg.traffic, cfg.far_signals, **cfg.walker_counts()))
@@ -171,7 +171,7 @@ def check_drive_config(cfg: DriveConfig, workers: int = 1) -> None:
     if cfg.traffic not in ("none", "light", "busy"):
         raise ValueError(f"traffic is {cfg.traffic!r}, expected none, light or busy")
     from whydrive.world.town import Town
-    from whydrive.world.traffic import traffic_of
+    from whydrive.world.traffic.config import traffic_of
 
     for name, count in cfg.walker_counts().items():
         positive_int(name, count, low=0)

@@ -4,7 +4,7 @@ pedestrians (low-poly figures in varied clothes, legs and arms swinging with the
 the lit heads of the traffic lights, and the zebra crossings. Their shapes and palettes
 are in `whydrive.sensors.actor_shapes`.
 
-The camera never steps traffic: it gets `whydrive.world.traffic.Actors`, the `Light`s and
+The camera never steps traffic: it gets `whydrive.world.traffic.actors.Actors`, the `Light`s and
 the `Crossing`s of a frame and draws them as they are.
 
 Why it is drawn this way (llvmpipe, where each draw call and each triangle costs CPU time):
@@ -61,7 +61,8 @@ from whydrive.sensors.sky import HAZE_GLSL
 from whydrive.sensors.streets import SIDEWALK_Z, piece_xy
 from whydrive.sensors.town_props import light_lamps
 from whydrive.world.town import Town
-from whydrive.world.traffic import CAR, PARKED_CAR, Actors, Light
+from whydrive.world.traffic.actors import CAR, PARKED_CAR, Actors
+from whydrive.world.traffic.lights import Light
 
 CAR_DRAW_M = 160.0
 """Cars further than this are not drawn (a car is a few pixels there, deep in the haze)."""

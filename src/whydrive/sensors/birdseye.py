@@ -27,7 +27,8 @@ from whydrive.world.maneuver import MANEUVERS, Maneuver
 from whydrive.world.route import Route
 from whydrive.world.sumo_net import Crossing
 from whydrive.world.town import Town
-from whydrive.world.traffic import PEDESTRIAN, Actors, Light
+from whydrive.world.traffic.actors import PEDESTRIAN, Actors
+from whydrive.world.traffic.lights import Light
 
 MANEUVER_COLOURS = {
     Maneuver.GO_STRAIGHT: "#2b83ba",

@@ -329,7 +329,7 @@ class LiveDrive(threading.Thread):
         longitudinal action (stopping, waiting, moving off, ...). `far_signals`: each light
         also has a head across its junction (`TrafficConfig.far_signals`), as in drives
         recorded with `--far-signals`."""
-        from whydrive.world.traffic import traffic_of
+        from whydrive.world.traffic.config import traffic_of
 
         super().__init__(name="live-drive", daemon=True)
         self.traffic = traffic

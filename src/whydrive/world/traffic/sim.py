@@ -1,48 +1,5 @@
-"""Traffic: lights, other cars, parked cars and pedestrians in a town, driven by SUMO.
-
-`Traffic.create(town, cfg, seed)` starts nothing for `TrafficConfig` preset `none` (the
-default: today's static towns, at no cost). Otherwise it converts the town to SUMO's network
-(`whydrive.world.sumo_net`; SUMO's lane centre lines stay within millimetres of whydrive's)
-and runs Eclipse SUMO headless through libsumo, one 200 ms SUMO step every sixth 30 Hz
-physics tick (between steps, `actors()` carries each actor on at its speed and heading):
-
-- Traffic lights at every junction with traffic-light props (in the built-in and generated
-  towns, every junction: the props are these lights). One approach is green at a time
-  (green, yellow, all red), then the zebra crossings get their own walk phase while every
-  approach is red, so no two conflicting movements are ever green together. Green and walk
-  times and each junction's offset are drawn by seed. By default the programs are SUMO's
-  actuated ones (`TrafficConfig.signals`): SUMO's induction loops before each stop line
-  (which see the ego too) skip an approach nobody waits at and hold a green while cars keep
-  coming, up to the drawn length; the walk phase comes every cycle. "fixed" runs every
-  phase for its drawn length. (Every junction of the towns is signalised and T-junctions
-  serve one approach at a time, so fixed cycles of about 50 s keep a car waiting some 20 s
-  at each: `benchmarks/expert_traffic.py` compares the two.)
-- Other cars, which SUMO drives (Krauss car following, right of way, lights) on endless
-  random walks over the roads. The ego car is whydrive's: `step` moves SUMO's copy of it to
-  the pose whydrive gives (`vehicle.moveToXY`), so SUMO's cars and pedestrians react to it.
-- Pedestrians, which SUMO walks (striping model) along the sidewalks and over the zebras
-  on their walk phase, at 1.0-1.8 m/s drawn per person; and a few jaywalkers
-  (`whydrive.world.pedestrians`), whydrive's own walkers who cross mid-block now and then,
-  for whom SUMO's cars stop through an obstacle put on each lane while they are on the road.
-- Parked cars, static and whydrive's own: along the curbs of straight road pieces, away from
-  junctions, half up on the curb so that their road-side flank stays
-  `TrafficConfig.parked_inset_m` (1.15 m) off the lane centre: a car keeping its lane passes
-  them, which a 3.5 m lane with no parking strip allows no other way. They stand within the
-  sidewalk's road-side 1.2 m, which SUMO's network keeps as a strip nobody uses (only the
-  bodies narrow enough to fit there park), so SUMO's pedestrians and the jaywalkers walk
-  past them on the outer 0.8 m.
-
-SUMO steps at 5 Hz (`sumo_net.SUMO_DT`, which says why): the ego is placed in SUMO, SUMO
-steps and every actor is read back on every sixth tick. Between two steps an actor moves on
-at the speed and heading SUMO last gave it; lights switch on SUMO's steps; whydrive's own
-jaywalkers, collisions and stop lines run every tick.
-
-Same town, config and seed give the same traffic bit for bit (SUMO is seeded and single
-threaded; everything whydrive draws comes from seeded numpy generators).
-
-libsumo runs one simulation per process; `backend="traci"` runs SUMO as a separate process
-instead (slower per call, but any number at once).
-"""
+"""`Traffic`: the SUMO simulation of a town's lights, cars, parked cars and pedestrians
+(the package's docstring, `whydrive.world.traffic`, says how it runs)."""
 
 from __future__ import annotations
 
@@ -54,7 +11,7 @@ import os
 import statistics
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from itertools import chain
 from pathlib import Path
 
@@ -77,275 +34,30 @@ from whydrive.world.sumo_net import (
     sumo_home,
 )
 from whydrive.world.town import Town
+from whydrive.world.traffic.actors import (
+    ACTOR_DTYPE,
+    CAR,
+    CAR_BODIES,
+    EGO_LENGTH_M,
+    EGO_WIDTH_M,
+    N_COLOURS,
+    PARKED_CAR,
+    PEDESTRIAN,
+    PEDESTRIAN_LENGTH_M,
+    PEDESTRIAN_WIDTH_M,
+    Actors,
+)
+from whydrive.world.traffic.config import TrafficConfig
+from whydrive.world.traffic.lights import Light, actuated_phases, far_signal_position
 
 DT = 1.0 / 30.0
 """whydrive's physics tick (s): every `TICKS_PER_SUMO_STEP`-th `Traffic.step` steps SUMO."""
-
-ACTOR_KINDS = ("car", "parked_car", "pedestrian")
-CAR, PARKED_CAR, PEDESTRIAN = 0, 1, 2
-
-ACTOR_DTYPE = np.dtype([
-    ("id", np.int32), ("kind", np.int8), ("active", np.bool_),
-    ("x", np.float64), ("y", np.float64), ("yaw", np.float64), ("speed", np.float64),
-    ("length", np.float64), ("width", np.float64), ("colour", np.int8)])
-"""`Actors.records()` as one structured array (see `Actors` for the fields)."""
-
-N_COLOURS = 8
-
-CAR_BODIES = ((4.2, 1.75), (4.5, 1.8), (4.8, 1.85), (5.1, 1.95))
-"""(length, width) of the other cars' bodies, moving or parked (m)."""
-
-EGO_LENGTH_M, EGO_WIDTH_M = 5.0, 2.0  # highway-env's Vehicle
-PEDESTRIAN_LENGTH_M, PEDESTRIAN_WIDTH_M = 0.3, 0.5
 
 _PED_LOOK_S = 0.6
 _PED_CLEAR_M = 0.5  # the pedestrian's half width and a margin
 _EGO_MATCH_M = 10.0  # SUMO's lane search around the ego: small, since it is most of the cost
 _TOPUP_STEPS = 5  # routes and walks are extended once a second, long before they run out
 _WALK_EDGES = 40
-LIGHT_STATES = ("G", "y", "r")
-"""A light shows green, yellow or red."""
-
-
-COUNTS = ("cars", "parked_cars", "pedestrians", "jaywalkers")
-"""TrafficConfig's actor counts, which `traffic_of` can change in a preset."""
-
-
-@dataclass(frozen=True)
-class TrafficConfig:
-    """What moves in a town. `TrafficConfig()` is preset `none`: no actors, no lights.
-
-    Counts: `cars` (driven by SUMO), `parked_cars`, `pedestrians` (walked by SUMO) and
-    `jaywalkers` (whydrive's walkers who also cross mid-block). `lights` turns the
-    junctions' traffic lights on. Times are whydrive seconds; ranges are (low, high) drawn
-    uniformly by seed.
-    """
-
-    cars: int = 0
-    parked_cars: int = 0
-    pedestrians: int = 0
-    jaywalkers: int = 0
-    lights: bool = False
-    far_signals: bool = False
-    """Each light also has a head across the junction, on the approach's right, facing the
-    cars at its stop line: there the near head is above the camera's view, the far one in
-    it (`far_signal_position`). Drawn by the camera only; nothing else changes."""
-    # One approach at a time keeps a T-junction's cycle short enough (about 50 s) that a
-    # car waits at most some 40 s.
-    green_s: tuple[float, float] = (8.0, 15.0)
-    """Fixed signals: each green's length. Actuated: each green's longest (maxDur)."""
-    signals: str = "actuated"
-    """"actuated" (SUMO's gap-actuated control with phase skipping: an approach nobody
-    waits at is skipped, a green is held while cars keep coming, up to its maxDur) or
-    "fixed" (every phase its drawn length, every cycle)."""
-    min_green_s: float = 5.0
-    """Actuated signals: each green lasts at least this."""
-    yellow_s: float = 3.0
-    all_red_s: float = 1.0
-    walk_all_red_s: float = 4.0
-    """All red between the last car green and the walk phase: with the yellow, 7 s for a car
-    that entered at the end of the green to clear the junction and the zebra beyond it
-    before anyone starts across (SUMO's pedestrians do not see the ego in their way)."""
-    walk_s: tuple[float, float] = (6.0, 10.0)
-    walk_clear_s: float = 3.0
-    pedestrian_speed: tuple[float, float] = (1.0, 1.8)
-    jaywalk_every_s: tuple[float, float] = (20.0, 60.0)
-    parked_inset_m: float = 1.15
-
-    def __post_init__(self) -> None:
-        for name in COUNTS:
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"TrafficConfig.{name} is {v!r}, expected a whole number >= 0")
-        for name in ("green_s", "walk_s", "pedestrian_speed", "jaywalk_every_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, tuple) and len(v) == 2 and 0 < v[0] <= v[1]):
-                raise ValueError(f"TrafficConfig.{name} is {v!r}, expected (low, high) with "
-                                 f"0 < low <= high")
-        if self.signals not in ("actuated", "fixed"):
-            raise ValueError(f"TrafficConfig.signals is {self.signals!r}, expected 'actuated' "
-                             f"or 'fixed'")
-        for name in ("yellow_s", "all_red_s", "walk_clear_s", "parked_inset_m",
-                     "min_green_s", "walk_all_red_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TrafficConfig.{name} is {getattr(self, name)!r}, expected "
-                                 f"a positive number")
-
-    @property
-    def is_none(self) -> bool:
-        """No actors and no lights: nothing to simulate."""
-        return not (self.cars or self.parked_cars or self.pedestrians or self.jaywalkers
-                    or self.lights)
-
-    @property
-    def needs_sumo(self) -> bool:
-        return bool(self.cars or self.pedestrians or self.jaywalkers or self.lights)
-
-    @property
-    def n_actors(self) -> int:
-        return sum(getattr(self, name) for name in COUNTS)
-
-    @classmethod
-    def preset(cls, name: str) -> TrafficConfig:
-        """`none`, `light` or `busy`."""
-        try:
-            return PRESETS[name]
-        except KeyError:
-            raise ValueError(f"unknown traffic preset {name!r}: expected one of "
-                             f"{', '.join(PRESETS)}") from None
-
-    def with_counts(self, **counts: int) -> TrafficConfig:
-        """This config with some counts changed, e.g. `with_counts(cars=30)`."""
-        return replace(self, **counts)
-
-
-PRESETS: dict[str, TrafficConfig] = {
-    "none": TrafficConfig(),
-    "light": TrafficConfig(cars=8, parked_cars=6, pedestrians=8, jaywalkers=1, lights=True),
-    "busy": TrafficConfig(cars=24, parked_cars=16, pedestrians=22, jaywalkers=3, lights=True),
-}
-
-
-def traffic_of(preset: str, far_signals: bool = False,
-               **counts: int | None) -> str | TrafficConfig:
-    """What `EnvConfig.traffic` takes for a preset, with far-side heads or without and with
-    some of its counts changed (`counts`, e.g. `jaywalkers=30`; None keeps the preset's): the
-    name itself when nothing is changed, so that configs saved before far heads or count
-    overrides existed read the same."""
-    counts = {k: v for k, v in counts.items() if v is not None}
-    if not far_signals and not counts:
-        return preset
-    if preset == "none":
-        what = "far_signals" if far_signals else ", ".join(sorted(counts))
-        raise ValueError(f"{what} is set with traffic none; expected traffic light or busy "
-                         f"(the counts and far heads change a preset with traffic)")
-    for name in counts:
-        if name not in COUNTS:
-            raise ValueError(f"traffic count {name!r} is unknown: expected one of "
-                             f"{', '.join(COUNTS)}")
-    return replace(TrafficConfig.preset(preset), far_signals=far_signals, **counts)
-
-
-def _actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: bool
-                     ) -> list[tuple[float, str, float, float, tuple[int, ...]]]:
-    """SUMO's actuated program for one junction from its fixed one (per approach green,
-    yellow, all red; then walk and walk clearance): rows (duration, state, minDur, maxDur,
-    next phases). Rows 0..n-1 are the approaches' greens (min `min_green_s`, max the fixed
-    green's length), row n the walk phase (fixed length); then one yellow + all-red pair
-    per (green, next green). A green may go on to any approach later in the cycle, or to
-    the walk: SUMO picks the first with a car on its detector (skipping approaches nobody
-    waits at), the next in order when nobody waits anywhere. The walk comes every cycle,
-    so pedestrians wait at most one cycle; without crossings the cycle wraps round."""
-    n = (len(fixed) - (2 if walk else 0)) // 3
-    rows: list[list] = []
-    for i in range(n):
-        g, state = fixed[3 * i]
-        rows.append([g, state, min(cfg.min_green_s, g), g, ()])
-    if walk:
-        w, state = fixed[3 * n]
-        rows.append([w, state, w, w, ()])
-    all_red = "r" * len(fixed[0][1])
-
-    def transition(src: int, dst: int) -> int:
-        first = len(rows)
-        if src < n:
-            rows.append([cfg.yellow_s, fixed[3 * src + 1][1], cfg.yellow_s, cfg.yellow_s,
-                         (first + 1,)])
-            red = cfg.walk_all_red_s if walk and dst == n else cfg.all_red_s
-            rows.append([red, all_red, red, red, (dst,)])
-        else:  # the walk's clearance: everyone red
-            rows.append([cfg.walk_clear_s, all_red, cfg.walk_clear_s, cfg.walk_clear_s,
-                         (dst,)])
-        return first
-
-    for i in range(n):
-        targets = list(range(i + 1, n)) + ([n] if walk else list(range(i)))
-        rows[i][4] = tuple(transition(i, m) for m in targets)
-    if walk:
-        rows[n][4] = tuple(transition(n, m) for m in range(n))
-    return [tuple(r) for r in rows]
-
-
-@dataclass(frozen=True, eq=False)
-class Actors:
-    """Every actor at one tick, one row per actor in a layout fixed for the Traffic's life:
-    `id` (the row), `kind` (index into ACTOR_KINDS), `active` (False while a car waits to
-    enter the road), centre `x`, `y` (m), `yaw` (rad, CCW from +x), `speed` (m/s), footprint
-    `length` and `width` (m), `colour` (0..N_COLOURS-1). Arrays are read-only."""
-
-    id: np.ndarray
-    kind: np.ndarray
-    active: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    yaw: np.ndarray
-    speed: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    colour: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.id)
-
-    def records(self) -> np.ndarray:
-        """The same rows as one structured array of ACTOR_DTYPE."""
-        out = np.zeros(len(self), dtype=ACTOR_DTYPE)
-        for name in ACTOR_DTYPE.names:
-            out[name] = getattr(self, name)
-        return out
-
-    def mask(self, kind: str) -> np.ndarray:
-        """Rows of one kind: 'car', 'parked_car' or 'pedestrian'."""
-        if kind not in ACTOR_KINDS:
-            raise ValueError(f"actor kind {kind!r}: expected one of {', '.join(ACTOR_KINDS)}")
-        return self.kind == ACTOR_KINDS.index(kind)
-
-
-@dataclass(frozen=True)
-class Light:
-    """The traffic light of one junction approach, as it shows now.
-
-    `lane`: the approach lane it controls (highway-env index); `position`: its pole (the
-    traffic-light prop `prop`, or the right curb at the stop line where the approach has no
-    prop, prop -1); `stop_line`: the centre of the stop line, where the lane enters the
-    junction; `heading`: the approach's direction of travel; `state`: 'G', 'y' or 'r';
-    `far_position`: where a second head of the same light stands, across the junction on
-    the approach's right (`TrafficConfig.far_signals`), or None.
-    """
-
-    junction: str
-    lane: LaneIndex
-    position: tuple[float, float]
-    prop: int
-    stop_line: tuple[float, float]
-    heading: float
-    state: str
-    far_position: tuple[float, float] | None = None
-
-
-FAR_SIGNAL_BEYOND_M = 1.5
-"""Where the road goes on across the junction, a far head's pole stands this far beyond
-the junction's far edge."""
-
-
-def far_signal_position(centre: tuple[float, float], stop_line: tuple[float, float],
-                        heading: float, near: tuple[float, float], road_on: bool,
-                        lane_width: float) -> tuple[float, float]:
-    """Where the far head of an approach's light stands, as far to the right of the
-    approach's lane (`stop_line` is at its centre) as its near pole (`near`). Where the
-    road goes on across the junction (`road_on`: an approach comes the other way), beyond
-    the junction's far edge, which lies as far past the centre as the stop line lies
-    before it; where it ends there (the stem of a T), on the far sidewalk: as far past the
-    centre as the near pole is right of the road's centre line, which puts it as far
-    behind the far curb as the near one is behind its own."""
-    d = (math.cos(heading), math.sin(heading))
-    right = (math.sin(heading), -math.cos(heading))
-    to_centre = (centre[0] - stop_line[0]) * d[0] + (centre[1] - stop_line[1]) * d[1]
-    side = (near[0] - stop_line[0]) * right[0] + (near[1] - stop_line[1]) * right[1]
-    along = (2.0 * to_centre + FAR_SIGNAL_BEYOND_M if road_on
-             else to_centre + side + lane_width / 2)
-    return (float(stop_line[0] + along * d[0] + side * right[0]),
-            float(stop_line[1] + along * d[1] + side * right[1]))
 
 
 _LIBSUMO_OPEN: list[Traffic] = []
@@ -557,7 +269,7 @@ class Traffic:
             if cfg.signals == "actuated":
                 # Same draws as fixed signals (so a seed's other traffic is the same either
                 # way); the greens' drawn lengths become their maxDur.
-                phases = _actuated_phases(phases, cfg, bool(crossing_links))
+                phases = actuated_phases(phases, cfg, bool(crossing_links))
                 logic = self._logic(phases, actuated=True)
             else:
                 logic = self._logic(phases)

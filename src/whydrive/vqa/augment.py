@@ -26,6 +26,8 @@ PREFIX = "aug"
 STYLES = ("basic", "strong")
 """`basic`: colour jitter, crop, blur, JPEG. `strong`: those (the same draws) and haze,
 white balance, gamma and noise."""
+STYLE_TAGS = {"basic": "", "strong": "s"}
+"""Each style's letters in a cache key after `PREFIX` (basic's keys predate the styles)."""
 
 
 class AugKey(NamedTuple):
@@ -44,7 +46,7 @@ def augment_key(variant: int, frame: str, image: str, crop: bool = True,
         raise ValueError(f"augmentation variant must be 1 or more, got {variant}")
     if style not in STYLES:
         raise ValueError(f"augmentation style is {style!r}, expected one of {STYLES}")
-    tag = "s" if style == "strong" else ""
+    tag = STYLE_TAGS[style]
     return f"{PREFIX}{tag}{variant}{'' if crop else 'n'}:{frame}|{image}"
 
 
@@ -55,8 +57,9 @@ def parse_key(key: str) -> AugKey | None:
     head, _, rest = key.partition(":")
     frame, sep, image = rest.partition("|")
     tag = head[len(PREFIX):]
-    style = "strong" if tag.startswith("s") else "basic"
-    tag = tag.removeprefix("s")
+    style = next((s for s, letters in STYLE_TAGS.items() if letters and tag.startswith(letters)),
+                 "basic")
+    tag = tag.removeprefix(STYLE_TAGS[style])
     crop = not tag.endswith("n")
     tag = tag if crop else tag[:-1]
     if not tag.isdigit() or not sep:

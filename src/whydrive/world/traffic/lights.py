@@ -15,7 +15,7 @@ LIGHT_STATES = ("G", "y", "r")
 
 
 def actuated_phases(fixed: list[tuple[float, str]], cfg: TrafficConfig, walk: bool
-                     ) -> list[tuple[float, str, float, float, tuple[int, ...]]]:
+                    ) -> list[tuple[float, str, float, float, tuple[int, ...]]]:
     """SUMO's actuated program for one junction from its fixed one (per approach green,
     yellow, all red; then walk and walk clearance): rows (duration, state, minDur, maxDur,
     next phases). Rows 0..n-1 are the approaches' greens (min `min_green_s`, max the fixed

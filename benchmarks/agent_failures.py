@@ -5,10 +5,11 @@ Re-drives the given routes (route k is env seed k, as in `whydrive driver eval`,
 `--every`-th tick of its last `--seconds`: speed, the command (steering, throttle; below
 zero brakes), the lateral offset and the hazards of its observation (`pedestrian`,
 `walker`, `parked_car`, `lead_car`, `zebra`, the light and its stop line) as the env's
-`info` gives them.
+`info` gives them, and the hazard the agent's safety shield braked for (`shield`, null
+where the actor's command stood).
 
     python benchmarks/agent_failures.py --model models/agent-traffic --town town02 \\
-        --traffic busy --routes 13 64 73
+        --traffic busy --routes 13 64 73 [--no-shield]
 """
 
 import argparse
@@ -35,6 +36,8 @@ def main() -> None:
     ap.add_argument("--routes", type=int, nargs="+", required=True)
     ap.add_argument("--seconds", type=float, default=1.5)
     ap.add_argument("--every", type=int, default=5, help="env steps between reported ones")
+    ap.add_argument("--no-shield", action="store_true",
+                    help="the agent's actor alone, without its safety shield")
     a = ap.parse_args()
 
     from whydrive.config import EnvConfig
@@ -46,7 +49,7 @@ def main() -> None:
     else:
         from whydrive.agent.policy import load_agent_policy
 
-        make_policy = load_agent_policy(a.model)
+        make_policy = load_agent_policy(a.model, shield=not a.no_shield)
     env = TownDriveEnv(Town.named(a.town), EnvConfig(traffic=a.traffic))
     out = []
     try:
@@ -63,6 +66,8 @@ def main() -> None:
                               "d_m": info["d_m"], "in_junction": bool(info["in_junction"]),
                               "light": info.get("light_state"),
                               "stop_line_m": info.get("stop_line_m"),
+                              "shield": getattr(getattr(policy, "__self__", None),
+                                                "last_shield", None),
                               **{h: info.get(h) for h in HAZARDS}})
                 if terminated or truncated:
                     break
@@ -73,6 +78,7 @@ def main() -> None:
     finally:
         env.close()
     print(json.dumps({"driver": a.driver, "model": a.model if a.driver == "agent" else None,
+                      "shield": a.driver == "agent" and not a.no_shield,
                       "town": a.town, "traffic": a.traffic, "routes": out}))
 
 

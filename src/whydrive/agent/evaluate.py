@@ -34,6 +34,9 @@ class EpisodeResult:
     speed_limit_excess_s: float = 0.0
     time_stopped_s: float = 0.0
     max_lateral_accel_mps2: float = 0.0
+    shield_steps: dict[str, int] | None = None
+    """A driver with a safety shield (`agent.shield`): the steps on which it braked, by the
+    hazard it braked for; None for a driver without one."""
 
     @property
     def mean_speed_mps(self) -> float:
@@ -46,12 +49,17 @@ def run_episode(env: TownDriveEnv, policy: Policy, seed: int | None = None,
     if reset:
         reset()
     total = 0.0
+    owner = getattr(policy, "__self__", None)
+    shield = {} if getattr(owner, "shield", None) is not None else None
     while True:
         obs, r, terminated, truncated, info = env.step(policy(obs))
+        if shield is not None and owner.last_shield is not None:
+            shield[owner.last_shield] = shield.get(owner.last_shield, 0) + 1
         total += r
         if terminated or truncated:
             break
-    res = EpisodeResult(info["outcome"], total, env.steps, info["progress_m"], info["t_s"])
+    res = EpisodeResult(info["outcome"], total, env.steps, info["progress_m"], info["t_s"],
+                        shield_steps=shield)
     if "red_light_violations" in info:
         res.collision_with = info["collision_with"]
         res.red_light_violations = info["red_light_violations"]
@@ -106,4 +114,13 @@ def evaluate_driver(town: str | Town, make_policy: Callable[[EnvConfig], tuple[P
             max(r.max_lateral_accel_mps2 for r in results), 3)
         summary["failed_routes"] = [seed + k for k, r in enumerate(results)
                                     if r.outcome != "goal"]
+    if results and results[0].shield_steps is not None:
+        from whydrive.agent.shield import SHIELD_HAZARDS
+
+        steps = sum(r.steps for r in results)
+        by = {h: sum(r.shield_steps.get(h, 0) for r in results) for h in SHIELD_HAZARDS}
+        summary["shield"] = {"steps": sum(by.values()), "share_of_steps":
+                             round(sum(by.values()) / steps, 5) if steps else 0.0,
+                             "steps_by_hazard": by,
+                             "routes": sum(bool(r.shield_steps) for r in results)}
     return summary

@@ -5,6 +5,11 @@
 an env with a smaller action repeat (the default EnvConfig acts every tick, 30 Hz) the driver
 holds each of its actions for the matching number of calls, so it drives exactly as it was
 trained at any action repeat that divides its own.
+
+An agent directory with a `shield.json` (`agent.shield`, written by `whydrive agent shield`)
+drives with its safety shield: every command the actor gives, held or new, passes the
+shield's emergency-braking check on the observation of that tick. `action` (the probe the
+causes by intervention ask) includes it, so a hazard the shield braked for is a cause.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import numpy as np
 import torch as th
 
 from whydrive.agent.ddpg import TwoRateDDPG
+from whydrive.agent.shield import ShieldConfig, read_shield, shielded
 from whydrive.agent.train import AGENT_JSON, MODEL_ZIP, agent_config_from_json, read_agent_json
 from whydrive.agent.wrappers import ObservationScaling
 from whydrive.config import EnvConfig, from_dict
@@ -52,9 +58,11 @@ is refused in an env that differs from its training env in any of them."""
 class AgentDriver:
     """The trained actor of a model directory (`train_agent` or `export_agent` output)."""
 
-    def __init__(self, model_dir: str | Path, env_config: EnvConfig | None = None) -> None:
+    def __init__(self, model_dir: str | Path, env_config: EnvConfig | None = None,
+                 shield: bool = True) -> None:
         """Anything that is not a loadable agent directory raises ValueError in one sentence
-        naming the file."""
+        naming the file. `shield`: drive with the directory's shield (`shield.json`) where
+        it has one; False drives the actor alone."""
         model_dir = Path(model_dir)
         if not model_dir.is_dir():
             what = "is a file" if model_dir.exists() else "no such directory"
@@ -85,6 +93,10 @@ class AgentDriver:
             raise ValueError(f"{zip_path}: not a readable agent model ({reason}); "
                              f"{EXPECTED}") from None
         self.actor = model.actor.eval()
+        self.shield: ShieldConfig | None = read_shield(model_dir) if shield else None
+        self.last_shield: str | None = None
+        """The hazard the shield braked for on the last `act` (None: the actor's command
+        stood)."""
         self._divisors = th.as_tensor(self.scaling.divisors())
         self.env_config = env_config or self.train_env_config
         self.hold = self._hold_for(self.env_config)
@@ -116,30 +128,45 @@ class AgentDriver:
         """Forget the held action (call at every episode start)."""
         self._held = None
         self._age = 0
+        self.last_shield = None
 
-    def action(self, obs: np.ndarray) -> np.ndarray:
-        """The actor's action for a raw (unscaled) observation, without holding. An agent
-        trained without traffic, in an env with traffic, is given the paper's state alone
-        (the hazard features follow it): it drives blind to the traffic."""
+    def actor_action(self, obs: np.ndarray) -> np.ndarray:
+        """The actor's action for a raw (unscaled) observation, without holding or shield.
+        An agent trained without traffic, in an env with traffic, is given the paper's state
+        alone (the hazard features follow it): it drives blind to the traffic."""
         obs = np.asarray(obs, dtype=np.float32)[:len(self._divisors)]
         x = th.as_tensor(obs) / self._divisors
         with th.no_grad():
             return self.actor(x[None]).numpy()[0].astype(np.float32)
 
+    def _shielded(self, action: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, str | None]:
+        if self.shield is None:
+            return action, None
+        return shielded(action, np.asarray(obs, dtype=np.float32), self.env_config,
+                        self.shield)
+
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """The driver's action for a raw observation without holding: the actor's, through
+        the shield where the driver has one. Stateless (the causes' probe)."""
+        return self._shielded(self.actor_action(obs), obs)[0]
+
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """obs -> action; a new action every `hold` calls, the held one in between."""
+        """obs -> action; the actor decides every `hold` calls and its command is held in
+        between; the shield checks every call's command against that call's observation."""
         if self._held is None or self._age >= self.hold:
-            self._held = self.action(obs)
+            self._held = self.actor_action(obs)
             self._age = 0
         self._age += 1
-        return self._held.copy()
+        out, self.last_shield = self._shielded(self._held, obs)
+        return np.array(out, dtype=np.float32, copy=True)
 
 
-def load_agent_policy(model_dir: str | Path
+def load_agent_policy(model_dir: str | Path, shield: bool = True
                       ) -> Callable[[EnvConfig], tuple[Policy, Callable[[], None]]]:
     """`make_policy(env_config) -> (policy, reset)` for `evaluate_driver`, from a model
-    directory. The weights are read once; each `make_policy` call gets its own driver state."""
-    first = AgentDriver(model_dir)
+    directory (with its shield where it has one, unless `shield` is False). The weights are
+    read once; each `make_policy` call gets its own driver state."""
+    first = AgentDriver(model_dir, shield=shield)
 
     def make_policy(env_config: EnvConfig) -> tuple[Policy, Callable[[], None]]:
         driver = first.for_env(env_config)

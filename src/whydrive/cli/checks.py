@@ -114,12 +114,12 @@ def _town(name: str):
         _fail(str(e))
 
 
-def _agent(model: Path):
+def _agent(model: Path, shield: bool = True):
     """The driver of an agent directory (`load_agent_policy`), or the one-line error."""
     from whydrive.agent.policy import load_agent_policy
 
     try:
-        return load_agent_policy(model)
+        return load_agent_policy(model, shield=shield)
     except ValueError as e:
         _fail(str(e))
 

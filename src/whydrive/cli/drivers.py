@@ -31,10 +31,15 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
                 traffic: str = typer.Option("none", "--traffic",
                                             help="none, light or busy: SUMO's cars, parked "
                                                  "cars, pedestrians and lights"),
+                shield: bool = typer.Option(True, "--shield/--no-shield",
+                                            help="agent: drive with the model's safety "
+                                                 "shield (shield.json) where it has one; "
+                                                 "--no-shield drives the actor alone"),
                 as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
     """Drive N random routes and report success, departures, collisions and mean speed;
     in traffic also collisions by class, red-light violations, time over the speed limit,
-    time stopped and the largest lateral acceleration."""
+    time stopped and the largest lateral acceleration (and, for an agent with a shield, how
+    often the shield braked)."""
     _choice("--driver", driver, ("expert", "agent"))
     _at_least("--routes", routes, 1)
     _seed(seed)
@@ -47,7 +52,7 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
         from whydrive.agent.expert import expert_policy as make_policy
     else:
         # An agent trained without traffic reads the paper's state alone (AgentDriver).
-        make_policy = _agent(model or _default_agent())
+        make_policy = _agent(model or _default_agent(), shield)
     from rich.progress import Progress
 
     with Progress(transient=True, disable=as_json) as prog:
@@ -182,3 +187,33 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
         except (ValueError, FileExistsError, FileNotFoundError) as e:
             _fail(str(e))
     typer.echo(f"checkpoint in {path}")
+
+
+@agent_app.command("shield")
+def agent_shield(model: Path = typer.Option(..., "--model", help="agent directory"),
+                 off: bool = typer.Option(False, "--off", help="remove the shield"),
+                 standoff_m: float = typer.Option(1.5, "--standoff-m",
+                                                  help="stop this far short of a hazard"),
+                 trigger_mps2: float = typer.Option(2.0, "--trigger-mps2",
+                                                    help="act only where stopping needs "
+                                                         "at least this deceleration")
+                 ) -> None:
+    """Give an agent its safety shield (automatic emergency braking on its observation,
+    `whydrive.agent.shield`), written as shield.json in its directory; every driver of that
+    directory (eval, drive, serve, the causes) then drives with it. --off removes it."""
+    from whydrive.agent.policy import AgentDriver
+    from whydrive.agent.shield import SHIELD_JSON, ShieldConfig, write_shield
+
+    for flag, v in (("--standoff-m", standoff_m), ("--trigger-mps2", trigger_mps2)):
+        if not v >= 0:
+            _fail(f"{flag} is {v}, expected a number at least 0")
+    try:
+        AgentDriver(model, shield=False)  # a loadable agent, or its one-line error
+    except ValueError as e:
+        _fail(str(e))
+    if off:
+        (model / SHIELD_JSON).unlink(missing_ok=True)
+        typer.echo(f"{model}: no shield")
+        return
+    path = write_shield(model, ShieldConfig(standoff_m=standoff_m, trigger_mps2=trigger_mps2))
+    typer.echo(f"shield in {path}")

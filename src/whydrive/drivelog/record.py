@@ -482,6 +482,14 @@ def _info(cfg: DriveConfig) -> dict:
         from whydrive.agent.causes import CAUSES_VERSION
 
         info["causes_version"] = CAUSES_VERSION
+    if cfg.driver == "agent" and cfg.model:
+        # The agent's shield is part of the driver; logged only where there is one, so that
+        # drives recorded before shields existed resume as they were recorded.
+        from whydrive.agent.shield import read_shield
+
+        shield = read_shield(agent_path(cfg.model))
+        if shield is not None:
+            info["shield"] = to_dict(shield)
     return info
 
 

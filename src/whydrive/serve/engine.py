@@ -90,7 +90,10 @@ class Snapshot:
                 "throttle": _finite(float(i["throttle"])),
                 "action": str(i["maneuver"]),
                 **({"longitudinal_action": str(i["longitudinal_action"])}
-                   if "longitudinal_action" in i else {})}
+                   if "longitudinal_action" in i else {}),
+                # The hazard the agent's safety shield braked for on this step, where it did:
+                # the command logged is then the shield's, not the actor's.
+                **({"shield": str(i["shield"])} if i.get("shield") else {})}
 
     def frame_ref(self) -> dict[str, Any]:
         return {"id": self.frame_id, "source": self.source, "episode": self.episode,
@@ -365,6 +368,7 @@ class LiveDrive(threading.Thread):
         env = TownDriveEnv(self.town, EnvConfig(traffic=self.env_traffic))
         policy, reset = self.make_driver(env.config)
         probe = probe_for(policy)
+        owner = getattr(policy, "__self__", None)  # an AgentDriver tells what its shield did
         labeller = LongitudinalLabeller(env.config.dt_s * env.config.action_repeat)
         cam = Camera(env.town, self.width, self.height, appearance=self.appearance)
         dt = env.config.dt_s * env.config.action_repeat
@@ -384,6 +388,8 @@ class LiveDrive(threading.Thread):
                         next_t = time.monotonic()
                         continue
                     obs, _, term, trunc, info = env.step(policy(obs))
+                    if getattr(owner, "last_shield", None):
+                        info = {**info, "shield": owner.last_shield}
                     done = term or trunc
                     lon = labeller.update(info["speed_mps"]) if env.traffic is not None \
                         else None

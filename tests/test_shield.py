@@ -21,7 +21,7 @@ from whydrive.agent.shield import (
     shielded,
     write_shield,
 )
-from whydrive.config import EnvConfig
+from whydrive.config import EnvConfig, to_dict
 from whydrive.paths import MODELS
 
 SHIELD = ShieldConfig()
@@ -175,3 +175,31 @@ def test_a_dashboard_record_names_the_hazard_the_shield_braked_for():
     assert "shield" not in Snapshot(1, frame, jpeg(frame), info).state()
     state = Snapshot(1, frame, jpeg(frame), {**info, "shield": "walker"}).state()
     assert state["shield"] == "walker" and state["throttle"] == -0.6
+
+
+def test_in_traffic_the_commands_default_to_the_traffic_agent_with_its_shield(tmp_path,
+                                                                               monkeypatch):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from whydrive.cli.checks import _default_agent
+    from whydrive.drivelog.record import DEFAULT_TRAFFIC_AGENT, DriveConfig, _info, agent_path
+    from whydrive.paths import AGENT_DIR, TRAFFIC_AGENT_DIR
+
+    assert _default_agent() == AGENT_DIR and _default_agent("busy") == TRAFFIC_AGENT_DIR
+    assert read_shield(TRAFFIC_AGENT_DIR) == ShieldConfig()  # the committed agent has one
+    monkeypatch.chdir(tmp_path)
+    assert agent_path(DEFAULT_TRAFFIC_AGENT) == TRAFFIC_AGENT_DIR
+    # A drive records the shield it drove with.
+    info = _info(DriveConfig(driver="agent", model=DEFAULT_TRAFFIC_AGENT, traffic="busy"))
+    assert info["shield"] == to_dict(ShieldConfig())
+    assert "shield" not in _info(DriveConfig(driver="agent", model="models/agent-town01"))
+    # `driver eval` in traffic without --model: the traffic agent, its shield reported.
+    res = subprocess.run([str(Path(sys.executable).parent / "whydrive"), "driver", "eval",
+                          "--driver", "agent", "--town", "town02", "--traffic", "busy",
+                          "--routes", "1", "--seed", "64", "--json"], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["success_rate"] == 1.0 and out["shield"]["steps_by_hazard"]["walker"] > 0

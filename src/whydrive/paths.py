@@ -9,6 +9,9 @@ REPO = Path(__file__).resolve().parents[2]
 MODELS = REPO / "models"
 AGENT_DIR = MODELS / "agent-town01"
 """The committed DDPG agent (static towns)."""
+TRAFFIC_AGENT_DIR = MODELS / "agent-traffic"
+"""The committed DDPG agent in traffic, with its safety shield: the default driver of every
+command run with traffic (the static agent is blind to it)."""
 VQA_DIR = MODELS / "vqa-town01"
 """The committed explainer: the default `--model` of `vqa ask`, `serve` and `bench vqa`."""
 SCENE_VQA_DIR = MODELS / "vqa-scene-town01"

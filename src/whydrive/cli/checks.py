@@ -124,10 +124,12 @@ def _agent(model: Path, shield: bool = True):
         _fail(str(e))
 
 
-def _default_agent() -> Path:
+def _default_agent(traffic: str = "none") -> Path:
+    """The committed agent for a town without traffic, the traffic agent (with its safety
+    shield) in traffic: the static agent is blind to it."""
     from whydrive import paths
 
-    return paths.AGENT_DIR
+    return paths.AGENT_DIR if traffic == "none" else paths.TRAFFIC_AGENT_DIR
 
 
 def _vqa_dir(model: Path | None, flag: str = "--model", scene: bool = False) -> Path:

@@ -23,7 +23,8 @@ from whydrive.cli.checks import (
 
 @driver_app.command("eval")
 def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or agent"),
-                model: Path = typer.Option(None, "--model", show_default="models/agent-town01",
+                model: Path = typer.Option(None, "--model", show_default="models/agent-town01; "
+                                           "in traffic models/agent-traffic",
                                            help="agent checkpoint directory"),
                 town: str = typer.Option("town01", "--town", help=TOWN_HELP),
                 routes: int = typer.Option(100, "--routes"),
@@ -52,7 +53,7 @@ def driver_eval(driver: str = typer.Option("expert", "--driver", help="expert or
         from whydrive.agent.expert import expert_policy as make_policy
     else:
         # An agent trained without traffic reads the paper's state alone (AgentDriver).
-        make_policy = _agent(model or _default_agent(), shield)
+        make_policy = _agent(model or _default_agent(traffic), shield)
     from rich.progress import Progress
 
     with Progress(transient=True, disable=as_json) as prog:

@@ -25,7 +25,8 @@ from whydrive.cli.checks import (
 @app.command("drive")
 def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
           driver: str = typer.Option("agent", "--driver", help="agent or expert"),
-          model: str = typer.Option(None, "--model", show_default="models/agent-town01",
+          model: str = typer.Option(None, "--model", show_default="models/agent-town01; "
+                                    "in traffic models/agent-traffic",
                                     help="agent checkpoint directory"),
           routes: int = typer.Option(10, "--routes"),
           seed: int = typer.Option(0, "--seed"),
@@ -71,6 +72,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     from whydrive.drivelog.record import (
         CAMERA_FPS,
         DEFAULT_AGENT,
+        DEFAULT_TRAFFIC_AGENT,
         DriveConfig,
         DriveFailed,
         record_drives,
@@ -125,7 +127,8 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if driver == "agent" and model is None:
         # Recorded as typed (a drive resumes only under an identical config); loaded from
         # the committed agent when the working directory has no models/ folder.
-        model = DEFAULT_AGENT
+        # In traffic the traffic agent: the static one is blind to it.
+        model = DEFAULT_AGENT if traffic == "none" else DEFAULT_TRAFFIC_AGENT
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
                       appearance=appearance, frames=frames, fps=fps, route_max_m=route_max_m,

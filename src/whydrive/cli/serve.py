@@ -25,7 +25,8 @@ KEY_DEFAULT_HELP = "$WHYDRIVE_FORENSIC_KEY, else ~/.config/whydrive/forensic_ed2
 
 
 @app.command("serve")
-def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/agent-town01",
+def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/agent-town01; "
+                                        "in traffic models/agent-traffic",
                                         help="agent checkpoint dir, or 'expert'"),
               model: Path = typer.Option(None, "--model", show_default="models/vqa-town01",
                                          help="VQA checkpoint dir (default: the committed "
@@ -83,7 +84,7 @@ def serve_cmd(agent: str = typer.Option(None, "--agent", show_default="models/ag
 
     try:
         # Port, log and town are checked first (cheap), then the models as they load.
-        serve(agent or str(_default_agent()), model, town, host=host, port=port, db=db,
+        serve(agent or str(_default_agent(traffic)), model, town, host=host, port=port, db=db,
               drive=drive, key=key, checkpoint_every=checkpoint_every, witness=witness_out,
               traffic=traffic, far_signals=far_signals)
     except ValueError as e:

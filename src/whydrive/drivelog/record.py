@@ -26,6 +26,8 @@ RANDOM_LOOKS = ("random", "wide")
 """Appearances drawn per episode from its seed."""
 
 DEFAULT_AGENT = "models/agent-town01"
+DEFAULT_TRAFFIC_AGENT = "models/agent-traffic"
+"""The same for drives in traffic (`whydrive.paths.TRAFFIC_AGENT_DIR`)."""
 """`whydrive drive`'s default model, recorded as this string; it is loaded from the
 repository's committed agent (`whydrive.paths.AGENT_DIR`) when the working directory has no
 such folder, so the default works from anywhere and a drive still resumes under the same
@@ -107,10 +109,10 @@ def drive_config_of(info: dict, where: str) -> DriveConfig:
 def agent_path(model: str) -> Path:
     """Where the agent of `model` (as recorded) is loaded from: the default string falls back
     to the committed agent when the working directory has no such folder."""
-    if model == DEFAULT_AGENT and not Path(model).exists():
-        from whydrive.paths import AGENT_DIR
+    if model in (DEFAULT_AGENT, DEFAULT_TRAFFIC_AGENT) and not Path(model).exists():
+        from whydrive.paths import AGENT_DIR, TRAFFIC_AGENT_DIR
 
-        return AGENT_DIR
+        return AGENT_DIR if model == DEFAULT_AGENT else TRAFFIC_AGENT_DIR
     return Path(model)
 
 

@@ -79,7 +79,12 @@ async function stateLoop() {
       }
     }
     if (s.replay && !replayReady) { replayReady = true; setupReplay(); }
-    if (s.longitudinal_action) $("action").textContent = `${s.longitudinal_action}, ${s.action}`;
+    // The agent's safety shield overrode the actor's command on this step: say so, since
+    // the braking is then the shield's and not the learned policy's.
+    const shield = s.shield ? ` (safety shield braking for ${s.shield.replace("_", " ")})` : "";
+    if (s.longitudinal_action) {
+      $("action").textContent = `${s.longitudinal_action}, ${s.action}${shield}`;
+    }
   } catch (e) { /* the frame loop reports the connection */ }
   setTimeout(stateLoop, 250);
 }
@@ -155,7 +160,8 @@ async function logLoop(once) {
       if (r.kind === "auto" && once !== true) flashBox(r);
       const about = [r.family, r.cause, r.actor_id >= 0 ? `actor ${r.actor_id}` : null]
         .filter((x) => x).join(", ");
-      const action = r.longitudinal_action ? `${r.longitudinal_action}, ${r.action}` : r.action;
+      const action = (r.longitudinal_action ? `${r.longitudinal_action}, ${r.action}` : r.action)
+        + (r.shield ? ` [shield: ${r.shield}]` : "");
       for (const v of [r.seq, r.time.slice(11, 23), r.kind, action, r.question, r.answer,
                        about, r.top5[0].p.toFixed(2),
                        r.agree === null || r.agree === undefined ? "–" : (r.agree ? "yes" : "NO")]) {

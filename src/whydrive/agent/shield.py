@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from whydrive.agent.causes import _state_size
 from whydrive.config import EnvConfig, from_dict, to_dict
 from whydrive.env.hazards import (
     CLEARANCE_SCALE_M,
@@ -59,6 +60,8 @@ PARKED_SPARE_M = 0.05
 
 @dataclass(frozen=True)
 class ShieldConfig:
+    """The shield's settings, saved in an agent directory's `SHIELD_JSON`."""
+
     standoff_m: float = 1.5
     """Stop this far short of the hazard (front bumper to its near edge)."""
     trigger_mps2: float = 2.0
@@ -70,10 +73,6 @@ class ShieldConfig:
     """A walker counts as meeting the car when their times in its path come this close."""
     path_margin_m: float = 0.3
     """Swept width of the car's body either side, beyond its half width."""
-
-
-def _state_size(config: EnvConfig) -> int:
-    return 3 + 2 * config.n_waypoints
 
 
 def _walker_meets(gap: float, lat: float, v_lat: float, v: float, cfg: ShieldConfig) -> bool:

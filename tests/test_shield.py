@@ -50,6 +50,15 @@ def test_a_pedestrian_standing_close_ahead_is_braked_for_by_hand():
     # The actor already braking harder: its command stands.
     hard = np.array([0.0, -0.8], np.float32)
     assert shielded(hard, o, CFG, SHIELD) == (hard, None)
+    # The actor braking, but short of the 2.29 m/s^2 needed (-0.36: 2.16 m/s^2): with
+    # headroom 1 the shield brakes for exactly what is needed, -2.29 / 6.
+    soft = ShieldConfig(headroom=1.0)
+    out, why = shielded(np.array([0.0, -0.36], np.float32), o, CFG, soft)
+    assert why == "pedestrian" and out[1] == pytest.approx(-16 / 7 / 6, rel=1e-3)
+    # Whatever the actor commands, the shield's command is never less braking.
+    for throttle in np.linspace(-1, 1, 21):
+        got = shielded(np.array([0.0, throttle], np.float32), o, CFG, SHIELD)[0][1]
+        assert got <= throttle + 1e-6
     # 30 m ahead needs 0.28 m/s^2: the actor's to handle.
     assert shielded(np.array([0.0, 0.3], np.float32), scene(v=4.0, ped=30.0), CFG,
                     SHIELD)[1] is None
@@ -76,13 +85,14 @@ def test_lead_cars_parked_cars_and_standing_still():
     assert meetings(o, CFG, SHIELD)[0][:2] == (pytest.approx(36 / 13, rel=1e-3), "lead_car")
     o[-23 + 2] = 0.0  # the lead car as fast as the ego: nothing to close
     assert meetings(o, CFG, SHIELD)[0][0] == 0.0
-    # A parked car 1.15 m from the centre line: in the way only with the car 0.1 m or more
-    # to the right of its lane centre.
+    # Parked cars are not the shield's (`SHIELD_HAZARDS`): however close, and whatever the
+    # car's offset, it never holds the car behind one.
     park = scene(v=5.0)
-    park[-23 + 12:-23 + 15] = (1, 6.0 / 50, 1.15 / 2)
+    park[-23 + 12:-23 + 15] = (1, 2.0 / 50, 1.15 / 2)
+    park[1] = -0.3
     assert meetings(park, CFG, SHIELD) == []
-    park[1] = -0.15
-    assert meetings(park, CFG, SHIELD)[0][1] == "parked_car"
+    park[0] = 0.0
+    assert shielded(np.array([0.0, 0.5], np.float32), park, CFG, SHIELD)[1] is None
     # Standing, someone 1 m ahead, the actor moving off: held.
     out, why = shielded(np.array([0.0, 0.6], np.float32), scene(v=0.0, ped=1.0), CFG, SHIELD)
     assert why == "pedestrian" and out[1] == -1.0
@@ -99,16 +109,57 @@ def shielded_agent(tmp_path_factory):
     return d
 
 
+def test_a_directory_without_a_shield_drives_the_actor_alone(shielded_agent, tmp_path):
+    bare_dir = tmp_path / "bare"
+    shutil.copytree(shielded_agent, bare_dir)
+    (bare_dir / SHIELD_JSON).unlink()
+    driver = AgentDriver(bare_dir, EnvConfig(traffic="busy"))
+    o = scene(v=6.0, ped=6.0)
+    assert driver.shield is None
+    np.testing.assert_array_equal(driver.action(o), driver.actor_action(o))
+    driver.reset()
+    driver.act(o)
+    assert driver.last_shield is None
+
+
+def test_the_shield_command_writes_keeps_refuses_and_removes(shielded_agent, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    d = tmp_path / "agent"
+    shutil.copytree(shielded_agent, d)
+    cli = [str(Path(sys.executable).parent / "whydrive"), "agent", "shield", "--model", str(d)]
+
+    def run(*args):
+        return subprocess.run([*cli, *args], capture_output=True, text=True, timeout=120)
+
+    assert run("--conflict-s", "2").returncode == 0
+    assert run("--standoff-m", "2").returncode == 0  # keeps the conflict time given before
+    assert read_shield(d) == ShieldConfig(standoff_m=2.0, conflict_s=2.0)
+    for flag, value, said in (("--standoff-m", "inf", "--standoff-m is inf"),
+                              ("--headroom", "0.5", "--headroom is 0.5; expected a finite "
+                                                    "number at least 1")):
+        res = run(flag, value)
+        assert res.returncode == 2 and said in res.stderr, res.stderr
+        assert read_shield(d) == ShieldConfig(standoff_m=2.0, conflict_s=2.0)  # untouched
+    assert run("--off").returncode == 0 and read_shield(d) is None
+    with pytest.raises(ValueError, match="field headroom is 0.5"):
+        write_shield(d, ShieldConfig(headroom=0.5))
+    assert not (d / SHIELD_JSON).exists()
+
+
 def test_the_agent_drives_through_its_shield_and_its_causes_see_it(shielded_agent):
     driver = AgentDriver(shielded_agent, EnvConfig(traffic="busy"))
     bare = AgentDriver(shielded_agent, EnvConfig(traffic="busy"), shield=False)
     assert driver.shield == SHIELD and bare.shield is None
     # 6 m/s, someone standing 6 m ahead (4 m/s^2 to stop short): the committed actor alone
-    # coasts on (throttle above 0), so the shield brakes.
+    # still commands throttle 0.12 (README), so the shield brakes.
     o = scene(v=6.0, ped=6.0)
     raw = driver.actor_action(o)
     want, why = shielded(raw, o, driver.env_config, SHIELD)
-    assert raw[1] > 0 and why == "pedestrian" and want[1] < -0.8
+    assert raw[1] == pytest.approx(0.12, abs=0.01)
+    assert why == "pedestrian" and want[1] < -0.8
     np.testing.assert_array_equal(driver.action(o), want)
     np.testing.assert_array_equal(bare.action(o), raw)
     driver.reset()
@@ -150,6 +201,8 @@ def test_route_64_of_town02_the_actor_alone_hits_a_pedestrian_the_shield_stops(
      "unknown field 'speed'"),
     ('{"format": "whydrive.agent-shield", "version": 1, "config": {"standoff_m": -1}}',
      "standoff_m is -1"),
+    ('{"format": "whydrive.agent-shield", "version": 1, "config": {"headroom": Infinity}}',
+     "headroom is inf"),
 ])
 def test_a_bad_shield_file_is_refused_naming_it(tmp_path, text, match):
     (tmp_path / SHIELD_JSON).write_text(text)

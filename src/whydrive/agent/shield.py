@@ -8,19 +8,22 @@ behind a learned planner for exactly this (automatic emergency braking; a "shiel
 reinforcement learning, Alshiekh et al., AAAI 2018), so whydrive does too, on the agent's
 own observation:
 
-- for each hazard group it shows (lead car, standing pedestrian, walking pedestrian,
-  parked car) the shield asks whether the car's body will meet it on the path, and if so
+- for each hazard group it shows (lead car, standing pedestrian, walking pedestrian; not
+  parked cars, `SHIELD_HAZARDS` says why) the shield asks whether the car's body will meet
+  it on the path, and if so
   what constant deceleration stops the car `standoff_m` short of it (against a lead car,
   the closing speed's);
 - where that deceleration is more than `trigger_mps2` and more than the actor's command
   gives, the throttle command becomes the brake that gives it with `headroom` to spare
-  (full braking at most); steering is left as the actor chose it;
+  (full braking at most, and never less than the actor's own brake); steering is left as
+  the actor chose it;
 - standing still with someone or something within `standoff_m` ahead, the car is held.
 
 A walking pedestrian meets the car when the time they are inside the car's swept width
 overlaps the time the car takes to pass their line, each widened by `conflict_s`; one
-standing in the path always does; a parked car only when the car's offset towards it puts
-its flank within `PARKED_SPARE_M` of it.
+standing in the path always does. The walker's offset reads at most 5 m in the observation
+(its scale) while walkers up to 8.5 m off the path are reported, so a far one is taken to
+be nearer than they are: the shield then brakes early, never late.
 
 Because the shield reads the observation alone, the causes by intervention
 (`agent.causes.causes_of`) see it as part of the driver: removing the pedestrian removes
@@ -40,12 +43,10 @@ import numpy as np
 from whydrive.agent.causes import _state_size
 from whydrive.config import EnvConfig, from_dict, to_dict
 from whydrive.env.hazards import (
-    CLEARANCE_SCALE_M,
     EGO_HALF_LENGTH_M,
     EGO_HALF_WIDTH_M,
     LEAD_RANGE_M,
     N_HAZARD,
-    PARKED_RANGE_M,
     PED_LATERAL_SCALE_M,
     PED_RANGE_M,
     PED_SPEED_SCALE_MPS,
@@ -53,9 +54,12 @@ from whydrive.env.hazards import (
     SPEED_SCALE_MPS,
 )
 
-SHIELD_HAZARDS = ("lead_car", "pedestrian", "walker", "parked_car")
-PARKED_SPARE_M = 0.05
-"""A parked car is in the way once the car's flank would pass it closer than this."""
+SHIELD_HAZARDS = ("lead_car", "pedestrian", "walker")
+"""What the shield brakes for. Not parked cars: the observation gives their clearance from
+the path's centre line (1.15 m for every one) and not where the car's body will be, so a
+check on them can only read the car's offset, which a stopped car cannot change (it would
+hold the car behind the parked one for good); and the one parked-car collision of town02's
+100 routes is the body sweeping wide out of a curve, which the offset does not show."""
 
 
 @dataclass(frozen=True)
@@ -101,7 +105,6 @@ def meetings(obs: np.ndarray, env_config: EnvConfig, cfg: ShieldConfig
     if len(obs) < m + N_HAZARD:
         return []
     v = max(float(obs[0]), 0.0)
-    d = float(obs[1])
     hz = obs[m:m + N_HAZARD]
     out = []
 
@@ -121,12 +124,6 @@ def meetings(obs: np.ndarray, env_config: EnvConfig, cfg: ShieldConfig
         v_lat = float(hz[19]) * PED_SPEED_SCALE_MPS
         if _walker_meets(gap, lat, v_lat, v, cfg):
             out.append((need(v, gap), "walker", gap))
-    if hz[12] > 0.5:
-        gap = float(hz[13]) * PARKED_RANGE_M
-        clearance = float(hz[14]) * CLEARANCE_SCALE_M
-        # Parked cars stand at the right curb: an offset to the right (d < 0) closes on them.
-        if clearance - EGO_HALF_WIDTH_M - max(-d, 0.0) < PARKED_SPARE_M and gap > 0.0:
-            out.append((need(v, gap), "parked_car", gap))
     return out
 
 
@@ -150,7 +147,7 @@ def shielded(action: np.ndarray, obs: np.ndarray, env_config: EnvConfig, cfg: Sh
     if need < cfg.trigger_mps2 or need <= commanded:
         return action, None
     out = np.array(action, dtype=np.float32, copy=True)
-    out[1] = -min(1.0, cfg.headroom * need / env_config.max_brake_mps2)
+    out[1] = min(throttle, -min(1.0, cfg.headroom * need / env_config.max_brake_mps2))
     return out, hazard
 
 
@@ -160,12 +157,28 @@ EXPECTED = (f"expected {{\"format\": \"{SHIELD_FORMAT}\", \"version\": {SHIELD_V
             f"\"config\": {{ShieldConfig's fields}}}} as `whydrive agent shield` writes it")
 
 
+def shield_problem(cfg: ShieldConfig) -> tuple[str, str] | None:
+    """The first of a shield's settings that is wrong and what it should be, as (field,
+    "is X; expected Y"); None where all are right."""
+    for name in ("standoff_m", "trigger_mps2", "headroom", "conflict_s", "path_margin_m"):
+        v = getattr(cfg, name)
+        least = 1.0 if name == "headroom" else 0.0
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                or v < least:
+            return name, f"is {v!r}; expected a finite number at least {least:g}"
+    return None
+
+
 def write_shield(model_dir: str | Path, cfg: ShieldConfig) -> Path:
-    """Give an agent directory its shield (`SHIELD_JSON`); returns the file's path."""
+    """Give an agent directory its shield (`SHIELD_JSON`); returns the file's path. Settings
+    `read_shield` would refuse raise ValueError, and nothing is written."""
     path = Path(model_dir) / SHIELD_JSON
+    problem = shield_problem(cfg)
+    if problem is not None:
+        raise ValueError(f"{path}: shield config field {problem[0]} {problem[1]}")
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps({"format": SHIELD_FORMAT, "version": SHIELD_VERSION,
-                               "config": to_dict(cfg)}, indent=2) + "\n")
+                               "config": to_dict(cfg)}, indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
     return path
 
@@ -187,10 +200,7 @@ def read_shield(model_dir: str | Path) -> ShieldConfig | None:
     if data.get("version") != SHIELD_VERSION:
         raise ValueError(f"{path}: field version is {data.get('version')!r}; {EXPECTED}")
     cfg = from_dict(ShieldConfig, data["config"], where=f"{path}: config")
-    for name in ("standoff_m", "trigger_mps2", "headroom", "conflict_s", "path_margin_m"):
-        v = getattr(cfg, name)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or v < 0:
-            raise ValueError(f"{path}: config field {name} is {v!r}; expected a number at "
-                             f"least 0")
+    problem = shield_problem(cfg)
+    if problem is not None:
+        raise ValueError(f"{path}: config field {problem[0]} {problem[1]}")
     return cfg

@@ -193,28 +193,51 @@ def agent_train(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
 @agent_app.command("shield")
 def agent_shield(model: Path = typer.Option(..., "--model", help="agent directory"),
                  off: bool = typer.Option(False, "--off", help="remove the shield"),
-                 standoff_m: float = typer.Option(1.5, "--standoff-m",
+                 standoff_m: float = typer.Option(None, "--standoff-m", show_default="1.5",
                                                   help="stop this far short of a hazard"),
-                 trigger_mps2: float = typer.Option(2.0, "--trigger-mps2",
+                 trigger_mps2: float = typer.Option(None, "--trigger-mps2",
+                                                    show_default="2.0",
                                                     help="act only where stopping needs "
-                                                         "at least this deceleration")
-                 ) -> None:
+                                                         "at least this deceleration"),
+                 headroom: float = typer.Option(None, "--headroom", show_default="1.25",
+                                                help="brake for this multiple of the "
+                                                     "deceleration needed (at least 1)"),
+                 conflict_s: float = typer.Option(None, "--conflict-s", show_default="1.0",
+                                                  help="a walker meets the car when their "
+                                                       "times in its path come this close"),
+                 path_margin_m: float = typer.Option(None, "--path-margin-m",
+                                                     show_default="0.3",
+                                                     help="the car's swept width beyond its "
+                                                          "half width")) -> None:
     """Give an agent its safety shield (automatic emergency braking on its observation,
     `whydrive.agent.shield`), written as shield.json in its directory; every driver of that
-    directory (eval, drive, serve, the causes) then drives with it. --off removes it."""
-    from whydrive.agent.policy import AgentDriver
-    from whydrive.agent.shield import SHIELD_JSON, ShieldConfig, write_shield
+    directory (eval, drive, serve, the causes) then drives with it. Settings not given keep
+    the directory's shield's (the defaults where it has none). --off removes it."""
+    import dataclasses
 
-    for flag, v in (("--standoff-m", standoff_m), ("--trigger-mps2", trigger_mps2)):
-        if not v >= 0:
-            _fail(f"{flag} is {v}, expected a number at least 0")
+    from whydrive.agent.policy import AgentDriver
+    from whydrive.agent.shield import (
+        SHIELD_JSON,
+        ShieldConfig,
+        read_shield,
+        shield_problem,
+        write_shield,
+    )
+
     try:
         AgentDriver(model, shield=False)  # a loadable agent, or its one-line error
+        base = read_shield(model) or ShieldConfig()
     except ValueError as e:
         _fail(str(e))
     if off:
         (model / SHIELD_JSON).unlink(missing_ok=True)
         typer.echo(f"{model}: no shield")
         return
-    path = write_shield(model, ShieldConfig(standoff_m=standoff_m, trigger_mps2=trigger_mps2))
+    given = {"standoff_m": standoff_m, "trigger_mps2": trigger_mps2, "headroom": headroom,
+             "conflict_s": conflict_s, "path_margin_m": path_margin_m}
+    cfg = dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
+    problem = shield_problem(cfg)
+    if problem is not None:
+        _fail(f"--{problem[0].replace('_', '-')} {problem[1]}")
+    path = write_shield(model, cfg)
     typer.echo(f"shield in {path}")

@@ -26,12 +26,12 @@ RANDOM_LOOKS = ("random", "wide")
 """Appearances drawn per episode from its seed."""
 
 DEFAULT_AGENT = "models/agent-town01"
-DEFAULT_TRAFFIC_AGENT = "models/agent-traffic"
-"""The same for drives in traffic (`whydrive.paths.TRAFFIC_AGENT_DIR`)."""
 """`whydrive drive`'s default model, recorded as this string; it is loaded from the
 repository's committed agent (`whydrive.paths.AGENT_DIR`) when the working directory has no
 such folder, so the default works from anywhere and a drive still resumes under the same
 config."""
+DEFAULT_TRAFFIC_AGENT = "models/agent-traffic"
+"""The same for drives in traffic (`whydrive.paths.TRAFFIC_AGENT_DIR`)."""
 CAMERA_FPS = (1, 2, 3, 5, 6, 10, 15, 30)
 """Camera rates a 30 Hz physics can give: a frame every 30 / fps ticks, a whole number."""
 MAX_FRAME_SIDE = 8192

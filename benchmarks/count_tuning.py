@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from density_resolution import CROP_TOP, INPUT_HW, features, sample  # benchmarks/
+from density_resolution import CROP_TOP, lite0_blocks, sampled_features  # benchmarks/
 
 from whydrive.vqa.density import (
     DENSITY_KINDS,
@@ -121,25 +121,11 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     objects = read_objects(args.data)
-    enc = EfficientNetLiteEncoder("lite0", INPUT_HW)
-    enc.crop_top = CROP_TOP
-    strides = [np.ravel(b._block_args.stride)[0] for b in enc.net._blocks]
-    total = 2 * np.cumprod(strides)
-    b8, b16 = (int(np.nonzero(total == s)[0][-1]) for s in (8, 16))
-    tr = sample(args.data, "train", objects, args.train_frames, args.seed)
-    te = sample(args.data, "test", objects, args.test_frames, args.seed)
+    enc, blocks = lite0_blocks()
+    b8, b16 = blocks[8], blocks[16]
     t0 = time.monotonic()
-    if args.cache is not None and args.cache.exists():
-        cached = torch.load(args.cache, weights_only=True)
-        if list(cached["train"]) != tr or list(cached["test"]) != te:
-            raise SystemExit(f"{args.cache}: features of other frames; expected the same "
-                             f"--data, --train-frames, --test-frames and --seed")
-        xtr, xte = cached["xtr"], cached["xte"]
-    else:
-        xtr = features(enc, args.data, tr, {8: b8})[8]
-        xte = features(enc, args.data, te, {8: b8})[8]
-        if args.cache is not None:
-            torch.save({"train": tr, "test": te, "xtr": xtr, "xte": xte}, args.cache)
+    tr, te, ftr, fte = sampled_features(args, objects, enc, {8: b8})
+    xtr, xte = ftr[8], fte[8]
     features_s = round(time.monotonic() - t0, 1)
     frame_hw = load_rgb(args.data / tr[0]).shape[:2]
     initial = {k: v.clone() for k, v in Stage(enc, b8 + 1, b16).state_dict().items()}

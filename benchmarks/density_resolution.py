@@ -60,6 +60,36 @@ def features(enc: EfficientNetLiteEncoder, data: Path, images: list[str], blocks
     return {s: torch.cat(v) for s, v in out.items()}
 
 
+def lite0_blocks() -> tuple[EfficientNetLiteEncoder, dict[int, int]]:
+    """The frozen EfficientNet-Lite0 at the scene model's input, and the index of its last
+    block at stride 8 and at stride 16."""
+    enc = EfficientNetLiteEncoder("lite0", INPUT_HW)
+    enc.crop_top = CROP_TOP
+    strides = [np.ravel(b._block_args.stride)[0] for b in enc.net._blocks]
+    total = 2 * np.cumprod(strides)
+    return enc, {s: int(np.nonzero(total == s)[0][-1]) for s in (8, 16)}
+
+
+def sampled_features(args, objects: dict, enc: EfficientNetLiteEncoder, blocks: dict
+                     ) -> tuple[list[str], list[str], dict, dict]:
+    """The seeded training and test frames (`--train-frames`, `--test-frames`, `--seed`)
+    and their `blocks`' features, read from `--cache` where it holds these very frames,
+    else computed (and kept there when `--cache` is given)."""
+    tr = sample(args.data, "train", objects, args.train_frames, args.seed)
+    te = sample(args.data, "test", objects, args.test_frames, args.seed)
+    if args.cache is not None and args.cache.exists():
+        cached = torch.load(args.cache, weights_only=True)
+        if list(cached["train"]) != tr or list(cached["test"]) != te or \
+                set(cached["ftr"]) != set(blocks):
+            raise SystemExit(f"{args.cache}: features of other frames or blocks; expected "
+                             f"the same --data, --train-frames, --test-frames and --seed")
+        return tr, te, cached["ftr"], cached["fte"]
+    ftr, fte = features(enc, args.data, tr, blocks), features(enc, args.data, te, blocks)
+    if args.cache is not None:
+        torch.save({"train": tr, "test": te, "ftr": ftr, "fte": fte}, args.cache)
+    return tr, te, ftr, fte
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, type=Path)
@@ -72,24 +102,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     objects = read_objects(args.data)
-    enc = EfficientNetLiteEncoder("lite0", INPUT_HW)
-    enc.crop_top = CROP_TOP
-    strides = [np.ravel(b._block_args.stride)[0] for b in enc.net._blocks]
-    total = 2 * np.cumprod(strides)
-    blocks = {s: int(np.nonzero(total == s)[0][-1]) for s in (8, 16)}
-    tr = sample(args.data, "train", objects, args.train_frames, args.seed)
-    te = sample(args.data, "test", objects, args.test_frames, args.seed)
+    enc, blocks = lite0_blocks()
     t0 = time.monotonic()
-    if args.cache is not None and args.cache.exists():
-        cached = torch.load(args.cache, weights_only=True)
-        if list(cached["train"]) != tr or list(cached["test"]) != te:
-            raise SystemExit(f"{args.cache}: features of other frames; expected the same "
-                             f"--data, --train-frames, --test-frames and --seed")
-        ftr, fte = cached["ftr"], cached["fte"]
-    else:
-        ftr, fte = features(enc, args.data, tr, blocks), features(enc, args.data, te, blocks)
-        if args.cache is not None:
-            torch.save({"train": tr, "test": te, "ftr": ftr, "fte": fte}, args.cache)
+    tr, te, ftr, fte = sampled_features(args, objects, enc, blocks)
     frame_hw = load_rgb(args.data / tr[0]).shape[:2]
     res: dict = {"data": str(args.data), "train_frames": len(tr), "test_frames": len(te),
                  "epochs": args.epochs, "lr": args.lr,

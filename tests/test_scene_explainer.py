@@ -237,11 +237,50 @@ def test_a_refusal_is_no_change_of_explanation():
     for removed in (pd.Series(["none", "red_light", None, "pedestrian"]),
                     pd.Series(["none", "red_light", None, "pedestrian"], dtype=object)):
         assert answer_changed(removed, causes) == [True, False, False, True]
+    alone = pd.Series(["red_light", "red_light", None, "lead_car"])
     df = pd.DataFrame({"cause": causes, "pred": causes, "agree": True, "conf": 0.9,
                        "pred_removed": removed, "cause_in_view": True, "replay_diff": 1.0,
-                       "changed": answer_changed(removed, causes), "agent_changes": True})
+                       "changed": answer_changed(removed, causes), "agent_changes": True,
+                       "also_removed": [0, 0, 0, 2], "pred_removed_alone": alone,
+                       "cause_in_view_alone": True,
+                       "changed_alone": answer_changed(alone, causes)})
     cf = summarize_scene(df)["counterfactual"]
     assert cf["causal_faithfulness"] == 0.5 and cf["no_cause_in_view"] == 0.25
+    # The lead car's queue removed with it: the whole hazard changed the answer, the car
+    # alone did not.
+    assert cf["frames_hazard_wider"] == 1 and cf["per_cause"]["lead_car"]["hazard_wider"] == 1
+    assert cf["causal_faithfulness_actor_alone"] == 0.0
+    assert cf["per_cause"]["lead_car"]["changed_actor_alone"] == 0.0
+
+
+def test_a_removed_hazard_takes_the_queue_behind_it_and_the_other_pedestrian():
+    from whydrive.vqa.counterfactual import _apply, whole_hazard
+    from whydrive.world.traffic.actors import ACTOR_KINDS, Actors
+
+    # Ego at the origin heading +x. Rows: the lead car, the car queued behind it, a car in
+    # the next lane, a parked car at the kerb, a pedestrian standing in the path and
+    # one walking into it, and a car far beyond the lead car's range.
+    kinds = ["car", "car", "car", "parked_car", "pedestrian", "pedestrian", "car"]
+    xy = [(8, 0), (15, 0.5), (12, -3.6), (10, 2.8), (6, 0.3), (7, 1.5), (300, 0)]
+    n = len(kinds)
+    actors = Actors(id=np.arange(n), kind=np.array([ACTOR_KINDS.index(k) for k in kinds]),
+                    active=np.ones(n, bool), x=np.array([p[0] for p in xy], float),
+                    y=np.array([p[1] for p in xy], float), yaw=np.zeros(n),
+                    speed=np.zeros(n), length=np.full(n, 4.5), width=np.full(n, 1.8),
+                    colour=np.zeros(n, np.int8))
+    info = {"x": 0.0, "y": 0.0, "yaw": 0.0, "pedestrian": {"id": 4}, "walker": {"id": 5}}
+    lead = Intervention("remove", 0, "lead_car")
+    assert whole_hazard(actors, info, lead) == Intervention("remove", 0, "lead_car", (1,))
+    walker = Intervention("remove", 5, "pedestrian")
+    assert whole_hazard(actors, info, walker).also == (4,)
+    assert whole_hazard(actors, {**info, "walker": None}, Intervention(
+        "remove", 4, "pedestrian")) == Intervention("remove", 4, "pedestrian")
+    light = Intervention("green", 0, "red_light")
+    assert whole_hazard(actors, info, light) is light
+    after, _ = _apply(whole_hazard(actors, info, lead), actors, ())
+    assert after.active.tolist() == [False, False, True, True, True, True, True]
+    with pytest.raises(ValueError, match="only a removal"):
+        Intervention("green", 0, "red_light", (1,))
 
 
 def test_cli_scene_evaluate_and_counterfactual_faithfulness(scene, scene_model, tmp_path):

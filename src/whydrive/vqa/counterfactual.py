@@ -9,7 +9,10 @@ The ego's pose, the camera, the appearance and every other actor stay as they we
 
 `replay_interventions` yields, per asked frame, the original render, each intervention's
 render and the mean absolute difference between the original render and the logged JPEG
-(a replay that drifted from the recording shows up there). With `relabel` it also asks the
+(a replay that drifted from the recording shows up there). With `whole` it also renders
+each removal widened to its whole hazard (`whole_hazard`): the driver's observation with
+the lead car taken out has no car ahead, while the picture without that one car may show
+the next car of its queue in the same place. With `relabel` it also asks the
 driver's own policy why the car would act as it does in the world the intervention leaves
 (`agent.causes.causes_of` on the observation with that hazard taken out): the cause of the
 re-rendered frame, by the same definition as the logged one. The scene dataset trains on
@@ -41,10 +44,15 @@ class Intervention:
     kind: str
     target: int
     hazard: str = ""
+    also: tuple[int, ...] = ()
+    """Further actor rows removed with `target`: the rest of its hazard (`whole_hazard`)."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("remove", "green"):
             raise ValueError(f"intervention is {self.kind!r}, expected remove or green")
+        if self.also and self.kind != "remove":
+            raise ValueError(f"intervention {self.kind} {self.target} removes actors "
+                             f"{list(self.also)}; only a removal can")
 
     @classmethod
     def for_cause(cls, cause: str, actor_id: int) -> Intervention | None:
@@ -70,6 +78,9 @@ class Rendered:
     """With `relabel`: per intervention, (cause, its actor id) of the car's action in the
     world without the hazard; None where the image and the observation would disagree
     (`relabelled_cause`)."""
+    wholes: dict[Intervention, Intervention] = dataclasses.field(default_factory=dict)
+    """With `whole`: per intervention asked for, the one that takes its whole hazard away
+    (`whole_hazard`; rendered among `variants` where it removes more)."""
 
 
 PATH_HALF_WIDTH_M = 2.5
@@ -78,7 +89,7 @@ ahead and within the hazard's range, would take the removed one's place in the w
 observation with the hazard removed has none."""
 
 
-def _another_in_path(actors, info: dict, iv: Intervention) -> bool:
+def _others_in_path(actors, info: dict, iv: Intervention) -> tuple[int, ...]:
     from whydrive.env.hazards import LEAD_RANGE_M, PARKED_RANGE_M
 
     kind, reach = {"lead_car": ("car", LEAD_RANGE_M),
@@ -88,8 +99,31 @@ def _another_in_path(actors, info: dict, iv: Intervention) -> bool:
     ahead, side = c * dx + s * dy, -s * dx + c * dy
     near = (actors.mask(kind) & np.asarray(actors.active, dtype=bool) & (ahead > 0)
             & (ahead < reach) & (np.abs(side) < PATH_HALF_WIDTH_M))
-    near[iv.target] = False
-    return bool(near.any())
+    if 0 <= iv.target < len(near):
+        near[iv.target] = False
+    return tuple(int(i) for i in np.flatnonzero(near))
+
+
+def _another_in_path(actors, info: dict, iv: Intervention) -> bool:
+    return bool(_others_in_path(actors, info, iv))
+
+
+def whole_hazard(actors, info: dict, iv: Intervention) -> Intervention:
+    """`iv` widened to what the observation's removal of its hazard takes away
+    (`agent.causes.remove_hazard`), so that the picture and the driver's observation get
+    the same intervention: with a lead (or parked) car, the cars of its kind that would
+    take its place, in the path ahead within the hazard's range (the rest of a queue); with
+    a pedestrian, the other pedestrian the observation holds (standing in the path or
+    walking into it). A light, or an actor alone in its hazard, is `iv` itself."""
+    if iv.kind != "remove" or iv.hazard not in ACTOR_CAUSES:
+        return iv
+    if iv.hazard == "pedestrian":
+        rest = sorted({int(p["id"]) for p in (info.get("pedestrian"), info.get("walker"))
+                       if p} - {iv.target})
+        more = tuple(i for i in rest if 0 <= i < len(actors.active))
+    else:
+        more = _others_in_path(actors, info, iv)
+    return dataclasses.replace(iv, also=more) if more else iv
 
 
 def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config,
@@ -120,8 +154,9 @@ def _apply(iv: Intervention | None, actors, lights):
         return actors, lights
     if iv.kind == "remove":
         active = np.array(actors.active, copy=True)
-        if 0 <= iv.target < len(active):
-            active[iv.target] = False
+        for i in (iv.target, *iv.also):
+            if 0 <= i < len(active):
+                active[i] = False
         active.setflags(write=False)
         return dataclasses.replace(actors, active=active), lights
     lights = tuple(dataclasses.replace(li, state="G") if k == iv.target else li
@@ -130,11 +165,13 @@ def _apply(iv: Intervention | None, actors, lights):
 
 
 def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]],
-                         relabel: Collection[tuple[int, int]] = ()) -> Iterator[Rendered]:
+                         relabel: Collection[tuple[int, int]] = (),
+                         whole: bool = False) -> Iterator[Rendered]:
     """Replay the episodes of `wanted` ({episode: {frame: [interventions]}}) of a recorded
     traffic drive and render each wanted frame as recorded and under each intervention;
     at the (episode, frame) pairs in `relabel`, each intervention's cause too
-    (`Rendered.causes`)."""
+    (`Rendered.causes`); with `whole`, each intervention widened to its whole hazard as
+    well (`Rendered.wholes`, `whole_hazard`)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from whydrive.drivelog.frames import FrameReader
     from whydrive.drivelog.record import (
@@ -180,16 +217,21 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                     actors, lights = tr.actors(), tr.lights()
                     orig = camera.render(info["x"], info["y"], info["yaw"], actors, lights,
                                          tr.crossings)
-                    variants = {}
+                    variants, wholes = {}, {}
                     for iv in frames[f]:
-                        a, li = _apply(iv, actors, lights)
-                        variants[iv] = camera.render(info["x"], info["y"], info["yaw"], a, li,
-                                                     tr.crossings)
+                        wholes[iv] = whole_hazard(actors, info, iv) if whole else iv
+                        for v in dict.fromkeys((iv, wholes[iv])):
+                            if v in variants:
+                                continue
+                            a, li = _apply(v, actors, lights)
+                            variants[v] = camera.render(info["x"], info["y"], info["yaw"], a,
+                                                        li, tr.crossings)
                     logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
                     causes = {iv: relabelled_cause(probe, obs, info, iv, env.config, actors)
                               for iv in frames[f]} if (k, f) in relabel else {}
-                    yield Rendered(k, f, orig, variants, diff, causes)
+                    yield Rendered(k, f, orig, variants, diff, causes,
+                                   wholes if whole else {})
                     if f >= last:
                         break
                 obs, _, terminated, truncated, info = env.step(policy(obs))

@@ -8,7 +8,11 @@ against the cause the drive logged, and what happens when that cause is taken aw
 - Counterfactual faithfulness: frames whose logged cause is an actor (lead car,
   pedestrian, parked car) or a red light are replayed and re-rendered without that actor,
   or with that light green (`vqa.counterfactual`), the previous frame too, and the cause
-  question asked again. The answer must name another cause (or nothing) instead: a refusal,
+  question asked again. The actor goes with the rest of its hazard
+  (`vqa.counterfactual.whole_hazard`), as the logged effect takes the hazard out of the
+  driver's observation: without a queue's first car the picture would still show the
+  next one where it stood, and the observation has no car ahead. The one actor alone
+  removed is reported beside it. The answer must name another cause (or nothing) instead: a refusal,
   or any answer naming no cause, is no change of explanation and is counted apart
   (`no_cause_in_view`). Beside it: how often the
   driver's own policy changes its action under the same intervention (the logged effect of
@@ -106,7 +110,8 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
     df["intervention"] = [Intervention.for_cause(c, a) for c, a in
                           zip(df["cause"], df["cause_actor_id"], strict=True)]
     cf = df[df["intervention"].notna()]
-    renders: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+    renders: dict[tuple, tuple[np.ndarray, np.ndarray, float]] = {}
+    wholes: dict[tuple, Intervention] = {}
     for (drive, ep), g in tqdm(list(cf.groupby(["drive", "episode"])), disable=not progress,
                                desc="replaying interventions"):
         wanted: dict[int, list[Intervention]] = {}
@@ -115,31 +120,59 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
                 wanted.setdefault(f, [])
                 if r.intervention not in wanted[f]:
                     wanted[f].append(r.intervention)
-        for out in replay_interventions(drive, {ep: wanted}):
+        for out in replay_interventions(drive, {ep: wanted}, whole=True):
             for iv, img in out.variants.items():
                 renders[(drive, ep, out.frame, iv)] = (img, out.original, out.logged_diff)
-    after, in_view, replay_diff = [], [], []
+            for iv, w in out.wholes.items():
+                wholes[(drive, ep, out.frame, iv)] = w
     rows = list(cf.itertuples())
-    for s in tqdm(range(0, len(rows), batch), disable=not progress, desc="cause removed"):
-        part = rows[s:s + batch]
-        got = [(renders.get((r.drive, r.episode, r.frame, r.intervention)),
-                renders.get((r.drive, r.episode, r.prev_frame, r.intervention))) for r in part]
-        ok = [i for i, (a, b) in enumerate(got) if a is not None and b is not None]
-        p = [None] * len(part)
-        if ok:
-            names, _ = _ask(ex, [got[i][0][0] for i in ok], [got[i][1][0] for i in ok],
-                            [cause_question(part[i].longitudinal) for i in ok])
-            for i, n in zip(ok, names, strict=True):
-                p[i] = n
-        after += p
-        in_view += [a is not None and b is not None and
-                    bool((a[0] != a[1]).any() or (b[0] != b[1]).any()) for a, b in got]
-        replay_diff += [a[2] if a is not None else float("nan") for a, _ in got]
-    cf = cf.assign(pred_removed=after, cause_in_view=in_view, replay_diff=replay_diff)
+
+    def key(r, f, whole: bool) -> tuple:
+        iv = r.intervention
+        return (r.drive, r.episode, f,
+                wholes.get((r.drive, r.episode, f, iv), iv) if whole else iv)
+
+    def removed(rows: list, whole: bool) -> tuple[list, list]:
+        """The cause answers with the cause removed (its whole hazard, or the actor alone)
+        and whether that changed the frame or its previous frame."""
+        after, in_view = [], []
+        for s in tqdm(range(0, len(rows), batch), disable=not progress,
+                      desc="cause removed" + ("" if whole else " (actor alone)")):
+            part = rows[s:s + batch]
+            got = [(renders.get(key(r, r.frame, whole)),
+                    renders.get(key(r, r.prev_frame, whole))) for r in part]
+            ok = [i for i, (a, b) in enumerate(got) if a is not None and b is not None]
+            p = [None] * len(part)
+            if ok:
+                names, _ = _ask(ex, [got[i][0][0] for i in ok], [got[i][1][0] for i in ok],
+                                [cause_question(part[i].longitudinal) for i in ok])
+                for i, n in zip(ok, names, strict=True):
+                    p[i] = n
+            after += p
+            in_view += [a is not None and b is not None and
+                        bool((a[0] != a[1]).any() or (b[0] != b[1]).any()) for a, b in got]
+        return after, in_view
+
+    after, in_view = removed(rows, whole=True)
+    extra = [len(key(r, r.frame, True)[3].also) for r in rows]
+    # The actor alone removed, where that is less than its hazard (at either frame).
+    wider = [i for i, r in enumerate(rows) if key(r, r.frame, True) != key(r, r.frame, False)
+             or key(r, r.prev_frame, True) != key(r, r.prev_frame, False)]
+    alone, alone_in_view = list(after), list(in_view)
+    for i, a, v in zip(wider, *removed([rows[i] for i in wider], whole=False), strict=True):
+        alone[i], alone_in_view[i] = a, v
+    replay_diff = [renders[(r.drive, r.episode, r.frame, r.intervention)][2]
+                   if (r.drive, r.episode, r.frame, r.intervention) in renders
+                   else float("nan") for r in rows]
+    cf = cf.assign(pred_removed=after, cause_in_view=in_view, also_removed=extra,
+                   pred_removed_alone=alone, cause_in_view_alone=alone_in_view,
+                   replay_diff=replay_diff)
     cf["changed"] = answer_changed(cf["pred_removed"], cf["cause"])
+    cf["changed_alone"] = answer_changed(cf["pred_removed_alone"], cf["cause"])
     cf["agent_changes"] = cf["agent_effect"] > CAUSE_MARGIN
     df = df.join(cf[["pred_removed", "cause_in_view", "replay_diff", "changed",
-                     "agent_changes"]])
+                     "agent_changes", "also_removed", "pred_removed_alone",
+                     "cause_in_view_alone", "changed_alone"]])
     res = summarize_scene(df)
     res.update(model=ex.config.kind, every=every)
     return res, df
@@ -159,6 +192,7 @@ def summarize_scene(df: pd.DataFrame) -> dict:
     cf = df[df["changed"].notna()] if "changed" in df else df.iloc[:0]
     if len(cf):
         seen = cf[cf["cause_in_view"].astype(bool)]
+        alone = cf[cf["cause_in_view_alone"].astype(bool)]
         res["counterfactual"] = {
             "frames": len(cf), "frames_cause_in_view": len(seen),
             "causal_faithfulness": float(seen["changed"].mean()) if len(seen) else None,
@@ -166,12 +200,20 @@ def summarize_scene(df: pd.DataFrame) -> dict:
             "no_cause_in_view": float((~seen["pred_removed"].map(names_a_cause)).mean())
             if len(seen) else None,
             "agent_changes_action": float(cf["agent_changes"].mean()),
+            "frames_hazard_wider": int((cf["also_removed"] > 0).sum()),
+            "causal_faithfulness_actor_alone": float(alone["changed_alone"].mean())
+            if len(alone) else None,
             "per_cause": {c: {"frames": int((cf["cause"] == c).sum()),
                               "in_view": int((seen["cause"] == c).sum()),
                               "changed_in_view": float(seen.loc[seen["cause"] == c,
                                                                 "changed"].mean())
                               if (seen["cause"] == c).any() else None,
                               "changed_all": float(cf.loc[cf["cause"] == c, "changed"].mean()),
+                              "hazard_wider": int(((cf["cause"] == c)
+                                                   & (cf["also_removed"] > 0)).sum()),
+                              "changed_actor_alone": float(alone.loc[alone["cause"] == c,
+                                                                     "changed_alone"].mean())
+                              if (alone["cause"] == c).any() else None,
                               "agent_changes": float(cf.loc[cf["cause"] == c,
                                                             "agent_changes"].mean())}
                           for c in CAUSES if (cf["cause"] == c).any()},
@@ -198,7 +240,12 @@ def write_scene_faithfulness(out: Path, res: dict, df: pd.DataFrame,
         lines += ["", "## Remove the cause, and the answer changes", "",
                   f"{cf['frames']} frames whose cause is an actor or a red light, re-rendered "
                   f"without it (the light green); in {cf['frames_cause_in_view']} the cause "
-                  f"is in view (removing it changes the frame or its previous frame).", "",
+                  f"is in view (removing it changes the frame or its previous frame). "
+                  f"The whole hazard is removed, as from the driver's observation: in "
+                  f"{cf['frames_hazard_wider']} frames that is more than the one actor (the "
+                  f"cars queued behind a removed lead car, the other pedestrian in the "
+                  f"path). With the one actor alone removed, the answer changes on "
+                  f"{_fmt(cf['causal_faithfulness_actor_alone'])} (cause in view).", "",
                   f"Causal faithfulness (the answer names another cause or nothing, cause "
                   f"in view): **{_fmt(cf['causal_faithfulness'])}**; over all these frames "
                   f"{cf['causal_faithfulness_all_frames']:.3f}; a refusal or an answer "
@@ -210,11 +257,13 @@ def write_scene_faithfulness(out: Path, res: dict, df: pd.DataFrame,
                   f"{cf['replay_logged_diff_mean']:.2f} (max {cf['replay_logged_diff_max']:.2f})"
                   f" of 255.", "",
                   "| cause | frames | in view | answer changed (in view) | changed (all) | "
-                  "agent changes |", "|---|---|---|---|---|---|"]
+                  "agent changes | hazard wider | changed, actor alone |",
+                  "|---|---|---|---|---|---|---|---|"]
         for c, r in cf["per_cause"].items():
             civ = "" if r["changed_in_view"] is None else f"{r['changed_in_view']:.3f}"
             lines.append(f"| {c} | {r['frames']} | {r['in_view']} | {civ} | "
-                         f"{r['changed_all']:.3f} | {r['agent_changes']:.3f} |")
+                         f"{r['changed_all']:.3f} | {r['agent_changes']:.3f} | "
+                         f"{r['hazard_wider']} | {_fmt(r['changed_actor_alone'])} |")
     if maneuver:
         lines += ["", "## The maneuver part (action question)", "", "| measure | value |",
                   "|---|---|"]

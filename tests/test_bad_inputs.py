@@ -184,9 +184,9 @@ def test_a_failed_worker_reports_its_cause_and_leaves_no_directory(tmp_path):
 
 
 def test_the_default_agent_string_is_recorded_and_found_from_anywhere(tmp_path, monkeypatch):
-    from whydrive.drivelog.record import DEFAULT_AGENT, DriveConfig, _info, agent_path
+    from whydrive.drivelog.drive_config import DEFAULT_AGENT, DriveConfig, agent_path, drive_info
 
     monkeypatch.chdir(tmp_path)
     assert agent_path(DEFAULT_AGENT) == AGENT_DIR
     assert agent_path("elsewhere/agent") == Path("elsewhere/agent")
-    assert _info(DriveConfig(model=DEFAULT_AGENT))["model"] == "models/agent-town01"
+    assert drive_info(DriveConfig(model=DEFAULT_AGENT))["model"] == "models/agent-town01"

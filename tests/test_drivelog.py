@@ -191,19 +191,19 @@ def test_a_traffic_drive_draws_far_side_heads_unless_told_not_to(tmp_path):
 
 
 def test_walker_counts_change_the_drives_traffic_and_old_drives_still_match(tmp_path):
-    from whydrive.drivelog.record import _env_config, _info, check_drive_config
+    from whydrive.drivelog.drive_config import check_drive_config, drive_info, env_config_of
     from whydrive.world.town import Town
     from whydrive.world.traffic import Traffic
 
     preset = DriveConfig(town="town01", driver="expert", traffic="busy", far_signals=True)
     # Left at the preset's, the counts are not in the info: a drive recorded before they
     # existed has the same info and resumes.
-    assert "jaywalkers" not in _info(preset)["config"]
-    assert "pedestrians" not in _info(preset)["config"]
+    assert "jaywalkers" not in drive_info(preset)["config"]
+    assert "pedestrians" not in drive_info(preset)["config"]
     cfg = DriveConfig(town="town01", driver="expert", traffic="busy", far_signals=True,
                       jaywalkers=12)
-    assert _info(cfg)["config"]["jaywalkers"] == 12
-    traffic = _env_config(cfg).traffic
+    assert drive_info(cfg)["config"]["jaywalkers"] == 12
+    traffic = env_config_of(cfg).traffic
     assert traffic.jaywalkers == 12 and traffic.far_signals and traffic.cars == 24
     with Traffic.create(Town.named("town01"), traffic, seed=5) as tr:
         assert len(tr._jay) == 12

@@ -237,7 +237,12 @@ def test_in_traffic_the_commands_default_to_the_traffic_agent_with_its_shield(tm
     from pathlib import Path
 
     from whydrive.cli.checks import _default_agent
-    from whydrive.drivelog.record import DEFAULT_TRAFFIC_AGENT, DriveConfig, _info, agent_path
+    from whydrive.drivelog.drive_config import (
+        DEFAULT_TRAFFIC_AGENT,
+        DriveConfig,
+        agent_path,
+        drive_info,
+    )
     from whydrive.paths import AGENT_DIR, TRAFFIC_AGENT_DIR
 
     assert _default_agent() == AGENT_DIR and _default_agent("busy") == TRAFFIC_AGENT_DIR
@@ -245,9 +250,9 @@ def test_in_traffic_the_commands_default_to_the_traffic_agent_with_its_shield(tm
     monkeypatch.chdir(tmp_path)
     assert agent_path(DEFAULT_TRAFFIC_AGENT) == TRAFFIC_AGENT_DIR
     # A drive records the shield it drove with.
-    info = _info(DriveConfig(driver="agent", model=DEFAULT_TRAFFIC_AGENT, traffic="busy"))
+    info = drive_info(DriveConfig(driver="agent", model=DEFAULT_TRAFFIC_AGENT, traffic="busy"))
     assert info["shield"] == to_dict(ShieldConfig())
-    assert "shield" not in _info(DriveConfig(driver="agent", model="models/agent-town01"))
+    assert "shield" not in drive_info(DriveConfig(driver="agent", model="models/agent-town01"))
     # `driver eval` in traffic without --model: the traffic agent, its shield reported.
     res = subprocess.run([str(Path(sys.executable).parent / "whydrive"), "driver", "eval",
                           "--driver", "agent", "--town", "town02", "--traffic", "busy",

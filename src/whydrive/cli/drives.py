@@ -69,14 +69,13 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     step's truth, the car's longitudinal action and, where it stops, slows or starts, why (by
     intervention on the driver's own policy). Rerunning the same command resumes an
     interrupted drive; --ray runs the episodes on a Ray cluster."""
-    from whydrive.drivelog.record import (
+    from whydrive.drivelog.drive_config import (
         CAMERA_FPS,
         DEFAULT_AGENT,
         DEFAULT_TRAFFIC_AGENT,
         DriveConfig,
-        DriveFailed,
-        record_drives,
     )
+    from whydrive.drivelog.record import DriveFailed, record_drives
     from whydrive.sensors.appearance import PRESETS
 
     _choice("--driver", driver, ("agent", "expert"))

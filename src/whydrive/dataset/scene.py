@@ -206,7 +206,7 @@ def head_seen(lamps_seen, y0, y1):
 
 def light_view(row) -> dict | None:
     """What a frame shows of the ego's light, from its drive row (drive log version 3,
-    `record.light_row`): `seen` when its three lamps are in view, nothing in front of them,
+    `drivelog.rows.light_row`): `seen` when its three lamps are in view, nothing in front of them,
     and its head at least `LIGHT_HEAD_PX_MIN` tall; `in_frame` when any of its head is in
     the frame; `box` the head's box where seen. None for a row without light boxes."""
     seen_n = getattr(row, "light_lamps_seen", None)

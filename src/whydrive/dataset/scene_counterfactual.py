@@ -126,8 +126,8 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
     from PIL import Image
     from tqdm import tqdm
 
+    from whydrive.drivelog.drive_config import drive_config_of
     from whydrive.drivelog.reader import DriveLog
-    from whydrive.drivelog.record import drive_config_of
     from whydrive.vqa.counterfactual import Intervention, replay_interventions
 
     out: list[CounterfactualFrame] = []

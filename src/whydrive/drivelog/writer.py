@@ -38,7 +38,7 @@ from PIL import Image
 DRIVELOG_FORMAT = "whydrive.drivelog"
 DRIVELOG_VERSION = 3
 """3: frames in traffic carry the ego's light's head in the frame (`light_x0` .. `light_y1`,
-`light_lamps_seen`; `record.light_row`). 2: frames may live only in the episode's video
+`light_lamps_seen`; `rows.light_row`). 2: frames may live only in the episode's video
 (`image` is then a video reference). Version 1 and 2 logs read as before (a version 2
 drive in traffic has no light boxes: `whydrive.dataset.scene` then asks about its lights
 as it always did)."""

@@ -433,7 +433,7 @@ class LiveDrive(threading.Thread):
         intervention on the driver, as a recorded drive logs it) and the actors in view
         with their boxes (what a scene answer's box is matched against)."""
         from whydrive.dataset.scene import VISIBLE_MIN, VISIBLE_PX_MIN
-        from whydrive.drivelog.record import frame_causes, light_row
+        from whydrive.drivelog.rows import frame_causes, light_row
 
         tr = env.traffic
         cap = cam.capture(info["x"], info["y"], info["yaw"], tr.actors(), tr.lights(),

@@ -173,13 +173,13 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
     (`Rendered.causes`); with `whole`, each intervention widened to its whole hazard as
     well (`Rendered.wholes`, `whole_hazard`)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from whydrive.drivelog.frames import FrameReader
-    from whydrive.drivelog.record import (
-        _env_config,
-        _make_policy,
+    from whydrive.drivelog.drive_config import (
         drive_config_of,
+        env_config_of,
         episode_camera,
+        make_policy,
     )
+    from whydrive.drivelog.frames import FrameReader
     from whydrive.env.town_env import TownDriveEnv
     from whydrive.world.town import Town
 
@@ -189,8 +189,8 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
         raise ValueError(f"{drive}: recorded without traffic; interventions need a drive "
                          f"recorded with `whydrive drive --traffic light|busy`")
     town = Town.named(cfg.town)
-    env = TownDriveEnv(town, _env_config(cfg))
-    policy, reset = _make_policy(cfg)(env.config)
+    env = TownDriveEnv(town, env_config_of(cfg))
+    policy, reset = make_policy(cfg)(env.config)
     if relabel:
         from whydrive.agent.causes import probe_for
 

@@ -94,6 +94,9 @@ def faithfulness_figures(faith: dict) -> dict:
         "frames_cause_in_view": cf.get("frames_cause_in_view"),
         "agent_changes_action": cf.get("agent_changes_action"),
         "no_cause_in_view": cf.get("no_cause_in_view"),
+        # Since the whole hazard is removed (a lead car with its queue): the one actor alone.
+        "frames_hazard_wider": cf.get("frames_hazard_wider"),
+        "causal_faithfulness_actor_alone": cf.get("causal_faithfulness_actor_alone"),
         "maneuver_agreement": (faith.get("maneuver") or {}).get("agreement"),
         "mirror_swap_rate": (faith.get("maneuver") or {}).get("mirror_swap_rate"),
     }

@@ -251,6 +251,11 @@ def test_a_refusal_is_no_change_of_explanation():
     assert cf["frames_hazard_wider"] == 1 and cf["per_cause"]["lead_car"]["hazard_wider"] == 1
     assert cf["causal_faithfulness_actor_alone"] == 0.0
     assert cf["per_cause"]["lead_car"]["changed_actor_alone"] == 0.0
+    # A table from before the whole hazard reads as the actor alone.
+    old = summarize_scene(df.drop(columns=["also_removed", "pred_removed_alone",
+                                           "cause_in_view_alone", "changed_alone"]))
+    assert old["counterfactual"]["causal_faithfulness_actor_alone"] == 0.5
+    assert old["counterfactual"]["frames_hazard_wider"] == 0
 
 
 def test_a_removed_hazard_takes_the_queue_behind_it_and_the_other_pedestrian():

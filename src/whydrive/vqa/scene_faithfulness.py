@@ -12,7 +12,12 @@ against the cause the drive logged, and what happens when that cause is taken aw
   (`vqa.counterfactual.whole_hazard`), as the logged effect takes the hazard out of the
   driver's observation: without a queue's first car the picture would still show the
   next one where it stood, and the observation has no car ahead. The one actor alone
-  removed is reported beside it. The answer must name another cause (or nothing) instead: a refusal,
+  removed is reported beside it, each over the frames its own removal changes. The
+  queue is found as the dataset builder finds it (`counterfactual._another_in_path`: a
+  straight corridor along the ego's heading), not by the observation's own path test
+  along the route, so in a bend it can miss a queued car or take an oncoming one; and of
+  the pedestrians it takes the two the observation holds (standing, walking), not every
+  one a group has in the path. The answer must name another cause (or nothing) instead: a refusal,
   or any answer naming no cause, is no change of explanation and is counted apart
   (`no_cause_in_view`). Beside it: how often the
   driver's own policy changes its action under the same intervention (the logged effect of
@@ -154,7 +159,8 @@ def scene_faithfulness(model_dir: str | Path, drives: list[str | Path], every: i
         return after, in_view
 
     after, in_view = removed(rows, whole=True)
-    extra = [len(key(r, r.frame, True)[3].also) for r in rows]
+    # Actors removed beyond the logged one, at the frame or its previous frame.
+    extra = [max(len(key(r, f, True)[3].also) for f in (r.frame, r.prev_frame)) for r in rows]
     # The actor alone removed, where that is less than its hazard (at either frame).
     wider = [i for i, r in enumerate(rows) if key(r, r.frame, True) != key(r, r.frame, False)
              or key(r, r.prev_frame, True) != key(r, r.prev_frame, False)]
@@ -192,6 +198,13 @@ def summarize_scene(df: pd.DataFrame) -> dict:
     cf = df[df["changed"].notna()] if "changed" in df else df.iloc[:0]
     if len(cf):
         seen = cf[cf["cause_in_view"].astype(bool)]
+        # Frames from before the whole hazard (no actor-alone columns): the same frames.
+        for col, like in (("cause_in_view_alone", "cause_in_view"),
+                          ("changed_alone", "changed")):
+            if col not in cf:
+                cf = cf.assign(**{col: cf[like]})
+        if "also_removed" not in cf:
+            cf = cf.assign(also_removed=0)
         alone = cf[cf["cause_in_view_alone"].astype(bool)]
         res["counterfactual"] = {
             "frames": len(cf), "frames_cause_in_view": len(seen),

@@ -112,7 +112,9 @@ class LongitudinalLabeller:
         return "speeding_up" if self._sign > 0 else "keeping_speed"
 
 
-def _state_size(config: EnvConfig) -> int:
+def state_size(config: EnvConfig) -> int:
+    """The paper's state at the head of the observation (speed, lateral offset, heading error
+    and the waypoints); traffic's hazard values follow it."""
     return 3 + 2 * config.n_waypoints
 
 
@@ -129,7 +131,7 @@ def _curvature(wp: np.ndarray) -> float:
 
 def present_hazards(obs: np.ndarray, config: EnvConfig) -> tuple[str, ...]:
     """The hazards of `HAZARDS` the observation shows (a light only while red or yellow)."""
-    m = _state_size(config)
+    m = state_size(config)
     out = []
     if len(obs) >= m + N_HAZARD:
         hz = obs[m:m + N_HAZARD]
@@ -151,7 +153,7 @@ def remove_hazard(obs: np.ndarray, hazard: str, config: EnvConfig) -> np.ndarray
     if hazard not in HAZARDS:
         raise ValueError(f"hazard is {hazard!r}, expected one of {', '.join(HAZARDS)}")
     out = np.array(obs, dtype=np.float32, copy=True)
-    m = _state_size(config)
+    m = state_size(config)
     if hazard == "curve":
         wp = out[3:m].reshape(-1, 2)
         first = wp[0].astype(np.float64)
@@ -196,7 +198,7 @@ Probe = Callable[[np.ndarray], np.ndarray]
 
 def _stop_line_m(obs: np.ndarray, config: EnvConfig) -> float:
     """The front bumper's distance to the next stop line (m), as the observation has it."""
-    return float(obs[_state_size(config) + 4]) * LIGHT_RANGE_M
+    return float(obs[state_size(config) + 4]) * LIGHT_RANGE_M
 
 
 def _without(obs: np.ndarray, hazards, config: EnvConfig) -> np.ndarray:

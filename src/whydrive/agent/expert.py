@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from whydrive.agent.causes import state_size
 from whydrive.config import EnvConfig
 from whydrive.env.hazards import (
     CLEARANCE_SCALE_M,
@@ -125,9 +126,6 @@ class ExpertDriver:
         self._round_m = 0.0
         self._round_nudge = 0.0
 
-    def _state_size(self) -> int:
-        return 3 + 2 * self.env_config.n_waypoints
-
     @staticmethod
     def _signed_curvature(wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`_curvature` with its sign: left positive."""
@@ -165,7 +163,7 @@ class ExpertDriver:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         cfg, ecfg = self.config, self.env_config
-        if len(obs) > self._state_size():
+        if len(obs) > state_size(self.env_config):
             return self._act_in_traffic(obs)
         v = float(obs[0])
         wp = np.asarray(obs[3:], dtype=np.float64).reshape(-1, 2)
@@ -233,7 +231,7 @@ class ExpertDriver:
 
     def _act_in_traffic(self, obs: np.ndarray) -> np.ndarray:
         cfg, ecfg = self.config, self.env_config
-        m = self._state_size()
+        m = state_size(self.env_config)
         hz = np.asarray(obs[m:m + N_HAZARD], dtype=np.float64)
         v = float(obs[0])
         wp = np.asarray(obs[3:m], dtype=np.float64).reshape(-1, 2)

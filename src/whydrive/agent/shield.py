@@ -35,12 +35,12 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from whydrive.agent.causes import _state_size
+from whydrive.agent.causes import state_size
 from whydrive.config import EnvConfig, from_dict, to_dict
 from whydrive.env.hazards import (
     EGO_HALF_LENGTH_M,
@@ -101,7 +101,7 @@ def meetings(obs: np.ndarray, env_config: EnvConfig, cfg: ShieldConfig
              ) -> list[tuple[float, str, float]]:
     """The hazards the car will meet, each as (the deceleration in m/s^2 that stops the car
     `standoff_m` short of it, its name in `SHIELD_HAZARDS`, its distance ahead in m)."""
-    m = _state_size(env_config)
+    m = state_size(env_config)
     if len(obs) < m + N_HAZARD:
         return []
     v = max(float(obs[0]), 0.0)
@@ -160,8 +160,8 @@ EXPECTED = (f"expected {{\"format\": \"{SHIELD_FORMAT}\", \"version\": {SHIELD_V
 def shield_problem(cfg: ShieldConfig) -> tuple[str, str] | None:
     """The first of a shield's settings that is wrong and what it should be, as (field,
     "is X; expected Y"); None where all are right."""
-    for name in ("standoff_m", "trigger_mps2", "headroom", "conflict_s", "path_margin_m"):
-        v = getattr(cfg, name)
+    for f in fields(cfg):
+        name, v = f.name, getattr(cfg, f.name)
         least = 1.0 if name == "headroom" else 0.0
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                 or v < least:

@@ -4,9 +4,8 @@ read from a `whydrive vqa faithfulness --protocol scene` report and the drives i
 - red lights: the share of answers that change when the light turns green, by the height of
   the light's head in the frame (`light_y1 - light_y0`, px) and by the distance to the stop
   line;
-- lead cars whose hazard was wider than the car (`also_removed` > 0): how many of them had
-  a visible car heading the other way inside the corridor `whole_hazard` removes (2.5 m
-  either side of the ego's heading, 50 m ahead), which the corridor then took as queued.
+- lead cars whose hazard was wider than the car (`also_removed` > 0, a queue): how many,
+  and the share of answers that change.
 
     python benchmarks/faithfulness_misses.py R   (R: the faithfulness report's --out)
 """
@@ -16,12 +15,9 @@ import itertools
 import json
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from whydrive.drivelog.reader import DriveLog
-from whydrive.env.hazards import LEAD_RANGE_M
-from whydrive.vqa.counterfactual import PATH_HALF_WIDTH_M
 
 HEAD_PX = (0, 10, 20, 40, 1000)
 STOP_M = (-1, 2, 5, 10, 20, 60)
@@ -44,23 +40,14 @@ def main() -> None:
     f = pd.read_csv(a.report / "frames.csv")
     f = f[f["changed"].notna()]
     f["changed"] = f["changed"].astype(bool)
-    tables, actors, rows = {}, {}, []
+    tables, rows = {}, []
     for r in f.itertuples():
         key = (r.drive, r.episode)
         if key not in tables:
-            log = DriveLog(r.drive)
-            tables[key] = log.table(r.episode).set_index("frame")
-            actors[key] = log.actors(r.episode)
+            tables[key] = DriveLog(r.drive).table(r.episode).set_index("frame")
         t = tables[key].loc[r.frame]
-        opposite = 0
-        if r.cause == "lead_car" and r.also_removed > 0:
-            av = actors[key]
-            av = av[(av.frame == r.frame) & (av.kind == "car") & (av.actor != r.cause_actor_id)
-                    & (av.x_m > 0) & (av.x_m < LEAD_RANGE_M)
-                    & (av.y_m.abs() < PATH_HALF_WIDTH_M)]
-            opposite = int((np.cos(av.yaw_rad) < 0).sum())
         rows.append({"head_px": float(t["light_y1"] - t["light_y0"]),
-                     "stop_line_m": float(t["stop_line_m"]), "opposite": opposite})
+                     "stop_line_m": float(t["stop_line_m"])})
     f = pd.concat([f.reset_index(drop=True), pd.DataFrame(rows)], axis=1)
     red = f[f["cause"] == "red_light"]
     queue = f[(f["cause"] == "lead_car") & (f["also_removed"] > 0)]
@@ -70,7 +57,6 @@ def main() -> None:
                       "by_head_px": _binned(red, "head_px", HEAD_PX),
                       "by_stop_line_m": _binned(red, "stop_line_m", STOP_M)},
         "lead_car_queues": {"frames": len(queue),
-                            "with_an_oncoming_car_removed": int((queue["opposite"] > 0).sum()),
                             "changed": round(float(queue["changed"].mean()), 3)
                             if len(queue) else None}}, indent=1))
 

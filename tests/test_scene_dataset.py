@@ -274,9 +274,11 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
     assert regular[top] <= without[top]
     kept = {r["Path"]: r for r in rows}
     for r in cf:
-        name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_([a-z_]+?)(\d+)\.jpg",
-                            r["Path"])
-        town, d, ep, fr, removed, target = name.groups()
+        # The actors taken out with the cause's own (its queue) follow it in the name.
+        name = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_([a-z_]+?)(\d+)((?:\+\d+)*)"
+                            r"\.jpg", r["Path"])
+        town, d, ep, fr, removed, target, more = name.groups()
+        assert not more or removed in info["hazard_wider"]
         assert r["Family"] == "cause" and r["Answer"] == CAUSE_ANSWER[r["Cause"]]
         original = f"images/{town}/d{d}_e{ep}_{fr}.jpg"
         row, _ = _frame(drives, original)

@@ -69,31 +69,69 @@ def test_a_refusal_is_no_change_of_explanation():
     assert old["counterfactual"]["frames_hazard_wider"] == 0
 
 
-def test_a_removed_hazard_takes_the_queue_behind_it_and_the_other_pedestrian():
+class _Still:
+    """Traffic that stands where a test puts it: the actors and no lights or crossings."""
+
+    crossings = ()
+
+    def __init__(self, actors) -> None:
+        self._actors = actors
+
+    def actors(self):
+        return self._actors
+
+    def lights(self):
+        return ()
+
+
+def test_a_removed_hazard_takes_its_queue_round_the_bend_and_every_pedestrian_in_the_path():
+    from whydrive.env.hazards import RouteHazards
     from whydrive.vqa.counterfactual import _apply, whole_hazard
+    from whydrive.world.route import Route
+    from whydrive.world.town import Town
     from whydrive.world.traffic.actors import ACTOR_KINDS, Actors
 
-    # Ego at the origin heading +x. Rows: the lead car, the car queued behind it, a car in
-    # the next lane, a parked car at the kerb, a pedestrian standing in the path and
-    # one walking into it, and a car far beyond the lead car's range.
-    kinds = ["car", "car", "car", "parked_car", "pedestrian", "pedestrian", "car"]
-    xy = [(8, 0), (15, 0.5), (12, -3.6), (10, 2.8), (6, 0.3), (7, 1.5), (300, 0)]
+    town = Town.named("town01")
+    lanes = [town.lane_by_id[k] for k in ("r0f0-r0f1", "r0f1-r0f2", "r0f2-r0f3")]
+    assert type(lanes[1].piece).__name__ == "Arc"
+    route = Route(town, lanes, 0.0, sum(ln.length for ln in lanes) - 1)
+    # Placed along the route (metres along it, metres left of it). Rows: the lead car,
+    # the car queued behind it in the bend (4.4 m off the straight line ahead, where a
+    # corridor along the ego's heading would miss it), an oncoming car in the other
+    # lane, a parked car at the kerb beyond the queue, two pedestrians standing in the
+    # path 0.8 m apart (one group: the observation holds one of them) and one on the
+    # pavement.
+    kinds = ["car", "car", "car", "parked_car", "pedestrian", "pedestrian", "pedestrian"]
+    place = [(18, 0.0), (44, 0.0), (14, 3.5), (70, -2.6), (9, 0.4), (9.8, -0.5), (12, -6.0)]
+    back = [False, False, True, False, False, False, False]
+    j = [int(np.searchsorted(route.s, s)) for s, _ in place]
+    h = route.heading[j]
+    x = route.x[j] - np.sin(h) * [lat for _, lat in place]
+    y = route.y[j] + np.cos(h) * [lat for _, lat in place]
     n = len(kinds)
     actors = Actors(id=np.arange(n), kind=np.array([ACTOR_KINDS.index(k) for k in kinds]),
-                    active=np.ones(n, bool), x=np.array([p[0] for p in xy], float),
-                    y=np.array([p[1] for p in xy], float), yaw=np.zeros(n),
-                    speed=np.zeros(n), length=np.full(n, 4.5), width=np.full(n, 1.8),
-                    colour=np.zeros(n, np.int8))
-    info = {"x": 0.0, "y": 0.0, "yaw": 0.0, "pedestrian": {"id": 4}, "walker": {"id": 5}}
+                    active=np.ones(n, bool), x=x, y=y, yaw=h + np.pi * np.array(back),
+                    speed=np.zeros(n), length=np.array([4.5] * 4 + [0.5] * 3),
+                    width=np.array([1.8] * 4 + [0.5] * 3), colour=np.zeros(n, np.int8))
+    h0 = route.heading[0]
+    off = -np.sin(h0) * (x[1] - route.x[0]) + np.cos(h0) * (y[1] - route.y[0])
+    assert off > 4.0  # off the line ahead: the bend
+    hz = RouteHazards(route, _Still(actors), 30 / 3.6, 0.0)
+    hz.read(float(route.x[0]), float(route.y[0]), float(route.heading[0]))
+    hz.features(0, 0.0, np.empty(23, np.float32))
+    assert hz.lead["id"] == 0 and hz.pedestrian["id"] in (4, 5) and hz.walker is None
     lead = Intervention("remove", 0, "lead_car")
-    assert whole_hazard(actors, info, lead) == Intervention("remove", 0, "lead_car", (1,))
-    walker = Intervention("remove", 5, "pedestrian")
-    assert whole_hazard(actors, info, walker).also == (4,)
-    assert whole_hazard(actors, {**info, "walker": None}, Intervention(
-        "remove", 4, "pedestrian")) == Intervention("remove", 4, "pedestrian")
+    assert whole_hazard(hz, 0, 0.0, lead) == Intervention("remove", 0, "lead_car", (1,))
+    # Asking again leaves what the env's last step found as it was.
+    assert hz.lead["id"] == 0 and hz._actors is actors
+    first = hz.pedestrian["id"]
+    other = 9 - first
+    ped = whole_hazard(hz, 0, 0.0, Intervention("remove", first, "pedestrian"))
+    assert ped == Intervention("remove", first, "pedestrian", (other,))
+    assert whole_hazard(hz, 0, 0.0, Intervention("remove", 3, "parked_car")).also == ()
     light = Intervention("green", 0, "red_light")
-    assert whole_hazard(actors, info, light) is light
-    after, _ = _apply(whole_hazard(actors, info, lead), actors, ())
+    assert whole_hazard(hz, 0, 0.0, light) is light
+    after, _ = _apply(whole_hazard(hz, 0, 0.0, lead), actors, ())
     assert after.active.tolist() == [False, False, True, True, True, True, True]
     with pytest.raises(ValueError, match="only a removal"):
         Intervention("green", 0, "red_light", (1,))

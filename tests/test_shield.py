@@ -245,10 +245,11 @@ def test_in_traffic_the_commands_default_to_the_traffic_agent_with_its_shield(tm
     )
     from whydrive.paths import AGENT_DIR, TRAFFIC_AGENT_DIR
 
-    assert _default_agent() == AGENT_DIR and _default_agent("busy") == TRAFFIC_AGENT_DIR
     assert read_shield(TRAFFIC_AGENT_DIR) == ShieldConfig()  # the committed agent has one
     monkeypatch.chdir(tmp_path)
+    # Where the working directory has no models/ folder: the committed agents.
     assert agent_path(DEFAULT_TRAFFIC_AGENT) == TRAFFIC_AGENT_DIR
+    assert _default_agent() == AGENT_DIR and _default_agent("busy") == TRAFFIC_AGENT_DIR
     # A drive records the shield it drove with.
     info = drive_info(DriveConfig(driver="agent", model=DEFAULT_TRAFFIC_AGENT, traffic="busy"))
     assert info["shield"] == to_dict(ShieldConfig())

@@ -125,11 +125,11 @@ def _agent(model: Path, shield: bool = True):
 
 
 def _default_agent(traffic: str = "none") -> Path:
-    """The committed agent for a town without traffic, the traffic agent (with its safety
-    shield) in traffic: the static agent is blind to it."""
-    from whydrive import paths
+    """Where the agent a command drives with when none is named loads from
+    (`drivelog.drive_config.default_agent`, as `whydrive drive` records it)."""
+    from whydrive.drivelog.drive_config import agent_path, default_agent
 
-    return paths.AGENT_DIR if traffic == "none" else paths.TRAFFIC_AGENT_DIR
+    return agent_path(default_agent(traffic))
 
 
 def _vqa_dir(model: Path | None, flag: str = "--model", scene: bool = False) -> Path:

@@ -71,9 +71,8 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     interrupted drive; --ray runs the episodes on a Ray cluster."""
     from whydrive.drivelog.drive_config import (
         CAMERA_FPS,
-        DEFAULT_AGENT,
-        DEFAULT_TRAFFIC_AGENT,
         DriveConfig,
+        default_agent,
     )
     from whydrive.drivelog.record import DriveFailed, record_drives
     from whydrive.sensors.appearance import PRESETS
@@ -126,8 +125,7 @@ def drive(town: str = typer.Option("town01", "--town", help=TOWN_HELP),
     if driver == "agent" and model is None:
         # Recorded as typed (a drive resumes only under an identical config); loaded from
         # the committed agent when the working directory has no models/ folder.
-        # In traffic the traffic agent: the static one is blind to it.
-        model = DEFAULT_AGENT if traffic == "none" else DEFAULT_TRAFFIC_AGENT
+        model = default_agent(traffic)
     cfg = DriveConfig(town=town, driver=driver, model=model if driver == "agent" else None,
                       routes=routes, seed=seed, width=width, height=height,
                       appearance=appearance, frames=frames, fps=fps, route_max_m=route_max_m,

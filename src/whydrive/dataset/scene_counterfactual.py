@@ -6,10 +6,12 @@ the answer must change). Counterfactual samples (Chen et al. 2020, "Counterfactu
 Synthesizing for Robust VQA") teach the difference: a training frame whose cause is an
 actor or a red light is added again, re-rendered with that actor removed or that light
 green (`vqa.counterfactual`: the drive replayed from its seed, the pose, camera and every
-other actor unchanged), the previous frame too, and asked the cause question. Its answer
-is the cause of the car's action in the world without the hazard, by the same definition
-as the logged one: the driver's own policy asked again with the hazard gone from its
-observation (`vqa.counterfactual.relabelled_cause`), often "nothing is in its way".
+other actor unchanged; a lead car goes with the rest of its queue, a pedestrian with the
+others in the path, as the observation loses them), the previous frame too, and asked the
+cause question. Its answer is the cause of the car's action in the world without the
+hazard, by the same definition as the logged one: the driver's own policy asked again with
+the hazard gone from its observation (`vqa.counterfactual.relabelled_cause`), often
+"nothing is in its way".
 
 Only the training split gets them, drawn from the frames it keeps; they keep the segment of
 the frame they come from, so validation by segment keeps both sides of a pair together.
@@ -38,6 +40,9 @@ class CounterfactualFrame:
     removed: str
     cause: str
     actor_id: int
+    also_removed: int = 0
+    """Actors taken out with the cause's own (`vqa.counterfactual.whole_hazard`): the rest
+    of a lead car's queue, the other pedestrians in the path."""
 
 
 def eligible(chosen: pd.DataFrame) -> pd.DataFrame:
@@ -117,12 +122,12 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
            limit: dict[str, int] | None = None,
            rng: np.random.Generator | None = None) -> list[CounterfactualFrame]:
     """Replay each picked frame's episode, render it and its previous frame without the
-    cause, write both as JPEGs under `root/images` and relabel the cause. Left out: frames
-    whose relabelling is undefined (`vqa.counterfactual.relabelled_cause`) and those whose
-    picture (the frame and its previous frame) the intervention leaves unchanged. `sources`
-    and `prev_frames` (frames back to the previous frame) by drive index. With `limit`, at
-    most that many frames per cause removed are kept, the episodes taken in an order
-    shuffled by `rng` so that no drive is cut first."""
+    cause's whole hazard (`vqa.counterfactual.whole_hazard`), write both as JPEGs under
+    `root/images` and relabel the cause. Left out: frames whose picture (the frame and its
+    previous frame) the intervention leaves unchanged. `sources` and `prev_frames` (frames
+    back to the previous frame) by drive index. With `limit`, at most that many frames per
+    cause removed are kept, the episodes taken in an order shuffled by `rng` so that no
+    drive is cut first."""
     from PIL import Image
     from tqdm import tqdm
 
@@ -149,11 +154,16 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                 if iv not in wanted[f]:
                     wanted[f].append(iv)
             asks.append((r, iv, prev))
-        renders, labels, changed = {}, {}, {}
+        renders, labels, changed, wholes = {}, {}, {}, {}
         asked = {(int(ep), int(r.frame)) for r, _, _ in asks}
-        for res in replay_interventions(path, {int(ep): wanted}, relabel=asked):
-            for iv, img in res.variants.items():
+        for res in replay_interventions(path, {int(ep): wanted}, relabel=asked, whole=True):
+            # Each frame's picture has the whole hazard taken out (a lead car's queue with
+            # it), as the relabelled observation has: the one actor alone would leave the
+            # next car of a queue where the observation has none.
+            for iv, w in res.wholes.items():
+                img = res.variants[w]
                 renders[(res.frame, iv)] = img
+                wholes[(res.frame, iv)] = w
                 labels[(res.frame, iv)] = res.causes.get(iv)
                 changed[(res.frame, iv)] = bool((img != res.original).any())
         for r, iv, prev in asks:
@@ -170,8 +180,11 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                 left[iv.hazard] -= 1
             names = []
             for f in (int(r.frame), prev):
+                # The actors taken with it are in the name: a frame and its previous frame
+                # can hold different queues.
+                more = "".join(f"+{k}" for k in wholes[(f, iv)].also)
                 name = (f"images/{r.town}/cf_d{d}_e{int(ep):06d}_{f:06d}_{iv.hazard}"
-                        f"{iv.target}.jpg")
+                        f"{iv.target}{more}.jpg")
                 dst = root / name
                 if not dst.exists():
                     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -180,12 +193,15 @@ def render(picked: pd.DataFrame, sources: dict[int, dict], root: Path,
                     os.replace(tmp, dst)
                 names.append(name)
             out.append(CounterfactualFrame(r, names[0], names[1], iv.hazard, label[0],
-                                           label[1]))
+                                           label[1], len(wholes[(int(r.frame), iv)].also)))
     return out
 
 
 def card(frames: list[CounterfactualFrame]) -> dict:
-    """What the card says of them: how many, the causes removed, the causes they answer."""
+    """What the card says of them: how many, the causes removed, the causes they answer,
+    and how many took more than the one actor (the whole hazard)."""
     return {"frames": len(frames),
             "removed": dict(sorted(Counter(f.removed for f in frames).items())),
+            "hazard_wider": dict(sorted(Counter(f.removed for f in frames
+                                                if f.also_removed).items())),
             "answers": dict(sorted(Counter(f.cause for f in frames).items()))}

@@ -90,6 +90,12 @@ def drive_config_of(info: dict, where: str) -> DriveConfig:
     return from_dict(DriveConfig, raw, where=where)
 
 
+def default_agent(traffic: str | None = "none") -> str:
+    """The agent a command drives with when none is named: the committed static agent
+    without traffic, the traffic agent in traffic (the static one is blind to it)."""
+    return DEFAULT_AGENT if traffic in (None, "none") else DEFAULT_TRAFFIC_AGENT
+
+
 def agent_path(model: str) -> Path:
     """Where the agent of `model` (as recorded) is loaded from: the default string falls back
     to the committed agent when the working directory has no such folder."""

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -381,6 +381,26 @@ class RouteHazards:
             out[12], out[13] = 1.0, g / PARKED_RANGE_M
             out[14] = min(park[1] / CLEARANCE_SCALE_M, 1.0)
             self.parked = {"id": park[0], "gap_m": g, "clearance_m": park[1]}
+
+    def found_without(self, i: int, v: float, removed) -> dict[str, dict[str, Any] | None]:
+        """The hazards `features` would find at the last pose (route index `i`, speed `v`)
+        were the actor rows `removed` not in the traffic: `info`'s lead_car, pedestrian,
+        walker and parked_car entries. What the last `features` found is kept, so the
+        env's next step is as it would have been."""
+        saved = (self._actors, self.lead, self.pedestrian, self.walker, self.parked,
+                 self.zebra, self._next_zebra)
+        a = self._actors
+        active = np.array(a.active, dtype=bool, copy=True)
+        rows = [int(k) for k in removed if 0 <= int(k) < len(active)]
+        active[rows] = False
+        try:
+            self._actors = replace(a, active=active)
+            self.features(i, v, np.empty(N_HAZARD, dtype=np.float32))
+            return {"lead_car": self.lead, "pedestrian": self.pedestrian,
+                    "walker": self.walker, "parked_car": self.parked}
+        finally:
+            (self._actors, self.lead, self.pedestrian, self.walker, self.parked,
+             self.zebra, self._next_zebra) = saved
 
     def info(self, i: int) -> dict[str, Any]:
         """Ground truth for `info`: every actor in the car's frame (x forward, y left, yaw

@@ -10,12 +10,13 @@ The ego's pose, the camera, the appearance and every other actor stay as they we
 `replay_interventions` yields, per asked frame, the original render, each intervention's
 render and the mean absolute difference between the original render and the logged JPEG
 (a replay that drifted from the recording shows up there). With `whole` it also renders
-each removal widened to its whole hazard (`whole_hazard`): the driver's observation with
-the lead car taken out has no car ahead, while the picture without that one car may show
-the next car of its queue in the same place. With `relabel` it also asks the
-driver's own policy why the car would act as it does in the world the intervention leaves
-(`agent.causes.causes_of` on the observation with that hazard taken out): the cause of the
-re-rendered frame, by the same definition as the logged one. The scene dataset trains on
+each removal widened to its whole hazard (`whole_hazard`, found by the env's own hazard
+features): the driver's observation with the lead car taken out has no car ahead, while
+the picture without that one car may show the next car of its queue in the same place.
+With `relabel` it also asks the driver's own policy why the car would act as it does in
+the world the intervention leaves (`agent.causes.causes_of` on the observation with that
+hazard taken out): the cause of the re-rendered frame, by the same definition as the
+logged one. The scene dataset trains on
 such frames (`dataset.scene`, `BuildConfig.counterfactual`).
 """
 
@@ -76,75 +77,55 @@ class Rendered:
     causes: dict[Intervention, tuple[str, int] | None] = dataclasses.field(
         default_factory=dict)
     """With `relabel`: per intervention, (cause, its actor id) of the car's action in the
-    world without the hazard; None where the image and the observation would disagree
-    (`relabelled_cause`)."""
+    world without the hazard (`relabelled_cause`); without `whole`, None where the hazard
+    is wider than the one actor, since the picture then keeps what the observation lost."""
     wholes: dict[Intervention, Intervention] = dataclasses.field(default_factory=dict)
     """With `whole`: per intervention asked for, the one that takes its whole hazard away
     (`whole_hazard`; rendered among `variants` where it removes more)."""
 
 
-PATH_HALF_WIDTH_M = 2.5
-"""Another actor of the removed kind whose centre is this close to the ego's heading line,
-ahead and within the hazard's range, would take the removed one's place in the world; the
-observation with the hazard removed has none."""
+WHOLE_HAZARD_MAX = 16
+"""At most this many actors taken out for one hazard (a queue as long as the lead car's range
+holds about 8 cars)."""
+
+_SLOTS = {"lead_car": ("lead_car",), "parked_car": ("parked_car",),
+          "pedestrian": ("pedestrian", "walker")}
+"""The `info` entries each actor hazard fills: `agent.causes.remove_hazard` empties them
+all (a pedestrian standing in the path and one walking into it are one hazard)."""
 
 
-def _others_in_path(actors, info: dict, iv: Intervention) -> tuple[int, ...]:
-    from whydrive.env.hazards import LEAD_RANGE_M, PARKED_RANGE_M
-
-    kind, reach = {"lead_car": ("car", LEAD_RANGE_M),
-                   "parked_car": ("parked_car", PARKED_RANGE_M)}[iv.hazard]
-    c, s = np.cos(info["yaw"]), np.sin(info["yaw"])
-    dx, dy = actors.x - info["x"], actors.y - info["y"]
-    ahead, side = c * dx + s * dy, -s * dx + c * dy
-    near = (actors.mask(kind) & np.asarray(actors.active, dtype=bool) & (ahead > 0)
-            & (ahead < reach) & (np.abs(side) < PATH_HALF_WIDTH_M))
-    if 0 <= iv.target < len(near):
-        near[iv.target] = False
-    return tuple(int(i) for i in np.flatnonzero(near))
-
-
-def _another_in_path(actors, info: dict, iv: Intervention) -> bool:
-    return bool(_others_in_path(actors, info, iv))
-
-
-def whole_hazard(actors, info: dict, iv: Intervention) -> Intervention:
+def whole_hazard(hazards, i: int, v: float, iv: Intervention) -> Intervention:
     """`iv` widened to what the observation's removal of its hazard takes away
     (`agent.causes.remove_hazard`), so that the picture and the driver's observation get
-    the same intervention: with a lead (or parked) car, the cars of its kind that would
-    take its place, in the path ahead within the hazard's range (the rest of a queue); with
-    a pedestrian, the other pedestrian the observation holds (standing in the path or
-    walking into it). A light, or an actor alone in its hazard, is `iv` itself."""
+    the same intervention: the env's own hazard finder (`RouteHazards.found_without`, at
+    route index `i` and speed `v`) asked again with the actors found so far taken out,
+    until the hazard's slots are empty. With a lead car, the rest of its queue (the cars
+    in the route's path ahead within the lead car's range, round a bend too, and not the
+    oncoming ones); with a pedestrian, every one the path would hold in turn. A light,
+    or an actor alone in its hazard, is `iv` itself."""
     if iv.kind != "remove" or iv.hazard not in ACTOR_CAUSES:
         return iv
-    if iv.hazard == "pedestrian":
-        rest = sorted({int(p["id"]) for p in (info.get("pedestrian"), info.get("walker"))
-                       if p} - {iv.target})
-        more = tuple(i for i in rest if 0 <= i < len(actors.active))
-    else:
-        more = _others_in_path(actors, info, iv)
-    return dataclasses.replace(iv, also=more) if more else iv
+    removed = [iv.target]
+    while len(removed) <= WHOLE_HAZARD_MAX:
+        found = hazards.found_without(i, v, removed)
+        more = [int(found[s]["id"]) for s in _SLOTS[iv.hazard] if found[s] is not None]
+        if not more:
+            break
+        removed.extend(dict.fromkeys(more))
+    return dataclasses.replace(iv, also=tuple(removed[1:])) if len(removed) > 1 else iv
 
 
-def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config,
-                     actors=None) -> tuple[str, int] | None:
+def relabelled_cause(probe, obs: np.ndarray, info: dict, iv: Intervention, env_config
+                     ) -> tuple[str, int]:
     """Why the driver (`probe`) would act as it does with `iv`'s hazard gone from its
-    observation: (cause, its actor id). None where the picture and that observation would
-    disagree: the observation takes every pedestrian in the path away at once, and has no
-    car in place of a removed lead (or parked) car, while the picture keeps another
-    pedestrian in the path, or the next car of a queue (`actors`, the scene's actors)."""
+    observation: (cause, its actor id). That is the cause of the picture with the whole
+    hazard removed (`whole_hazard`), not of one with a queued car or a second pedestrian
+    left standing in its place."""
     from whydrive.agent.causes import HAZARDS, cause_actor, causes_of, remove_hazard
 
     if iv.hazard not in HAZARDS:
         raise ValueError(f"intervention {iv} names no hazard; expected one made by "
                          f"Intervention.for_cause")
-    if iv.hazard == "pedestrian":
-        near = {int(p["id"]) for p in (info.get("pedestrian"), info.get("walker")) if p}
-        if near - {iv.target}:
-            return None
-    if iv.hazard in ("lead_car", "parked_car") and actors is not None and \
-            _another_in_path(actors, info, iv):
-        return None
     c = causes_of(probe, remove_hazard(obs, iv.hazard, env_config), env_config)
     return c.cause, cause_actor(c.cause, info)
 
@@ -219,8 +200,9 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                                          tr.crossings)
                     variants, wholes = {}, {}
                     for iv in frames[f]:
-                        wholes[iv] = whole_hazard(actors, info, iv) if whole else iv
-                        for v in dict.fromkeys((iv, wholes[iv])):
+                        wholes[iv] = whole_hazard(env.hazards, env.i, float(env.car.speed),
+                                                  iv)
+                        for v in dict.fromkeys((iv, wholes[iv]) if whole else (iv,)):
                             if v in variants:
                                 continue
                             a, li = _apply(v, actors, lights)
@@ -228,7 +210,10 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
                                                         li, tr.crossings)
                     logged = reader.read(log.frame_ref(table.loc[f, "image"]))
                     diff = float(np.abs(logged.astype(np.int16) - orig).mean())
-                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config, actors)
+                    # Without `whole`, the picture keeps the rest of a wider hazard that the
+                    # relabelled observation has not: no label holds for both.
+                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config)
+                              if whole or wholes[iv] == iv else None
                               for iv in frames[f]} if (k, f) in relabel else {}
                     yield Rendered(k, f, orig, variants, diff, causes,
                                    wholes if whole else {})

@@ -13,18 +13,17 @@ against the cause the drive logged, and what happens when that cause is taken aw
   driver's observation: without a queue's first car the picture would still show the
   next one where it stood, and the observation has no car ahead. The one actor alone
   removed is reported beside it, each over the frames its own removal changes. The
-  queue is found as the dataset builder finds it (`counterfactual._another_in_path`: a
-  straight corridor along the ego's heading), not by the observation's own path test
-  along the route, so in a bend it can miss a queued car or take an oncoming one; and of
-  the pedestrians it takes the two the observation holds (standing, walking), not every
-  one a group has in the path. The answer must name another cause (or nothing) instead: a refusal,
-  or any answer naming no cause, is no change of explanation and is counted apart
-  (`no_cause_in_view`). Beside it: how often the
-  driver's own policy changes its action under the same intervention (the logged effect of
-  removing the hazard above `CAUSE_MARGIN`; by the cause's definition it always does). A
-  cause the camera does not show (a light whose head is above the frame at the stop line)
-  leaves the frame unchanged by its removal; those frames are counted apart, since no
-  answer from the image can follow them.
+  hazard is found by the env's own path test (`RouteHazards.found_without`), asked again
+  with each actor it finds taken out until it finds none: every car of a queue along the
+  route, round a bend too and never an oncoming one, and every pedestrian the path holds.
+  The answer must name another cause (or nothing) instead: a refusal, or any answer
+  naming no cause, is no change of explanation and is counted apart
+  (`no_cause_in_view`). Beside it: how often the driver's own policy changes its action
+  under the same intervention (the logged effect of removing the hazard above
+  `CAUSE_MARGIN`; by the cause's definition it always does). A cause the camera does not
+  show (a light whose head is above the frame at the stop line) leaves the frame
+  unchanged by its removal; those frames are counted apart, since no answer from the
+  image can follow them.
 - The maneuver part of the answers, as for the maneuver protocols
   (`vqa.faithfulness`): agreement, mirror swap and the blank, noise and shuffled controls,
   with the scene protocol's action question.

@@ -345,6 +345,40 @@ def test_a_family_is_balanced_around_the_answers_it_already_holds():
     assert len(idx) == len(set(idx)) == 601
 
 
+def test_counted_in_the_counterfactual_answers_cannot_stay_the_majority():
+    """`_budget_over`: 3,000 counterfactual "nothing" answers over real candidates of four
+    causes (3,000 each, 1,000 pedestrians) and "nothing" (3,000). Sized from the real
+    answers alone (`_budget`) the family takes them all and "nothing" ends at 6,000 of
+    16,000 (0.375 of 5 answers); counted in, it takes the other causes and no real
+    "nothing", and the family is within the slack of even. Where the prior alone tips the
+    family, the budget is the one that leaves it most even."""
+    import numpy as np
+
+    from whydrive.dataset.scene_build import _budget, _budget_over, balanced_take
+
+    answers = (["red"] * 3000 + ["lead"] * 3000 + ["curve"] * 3000 + ["ped"] * 1000
+               + ["nothing"] * 3000)
+    prior = Counter(nothing=3000)
+
+    def family(b: int) -> Counter:
+        kept = Counter(answers[i] for i in balanced_take(answers, b, np.random.default_rng(0),
+                                                         prior))
+        return kept + prior
+
+    plain = family(_budget(answers, 20000))
+    assert plain["nothing"] / sum(plain.values()) > 0.35
+    b = _budget_over(answers, 20000, prior)
+    fam = family(b)
+    assert max(fam.values()) / sum(fam.values()) <= 0.2 + 0.05 + 1e-9
+    assert fam["red"] == fam["lead"] == fam["curve"] == 3000 and fam["ped"] == 1000
+    # Few real candidates: 400 of each cause cannot even out 3,000 "nothing"; the budget
+    # then takes every other cause and no real "nothing" (the least uneven family).
+    few = ["red"] * 400 + ["lead"] * 400 + ["nothing"] * 400
+    b = _budget_over(few, 5000, prior)
+    kept = Counter(few[i] for i in balanced_take(few, b, np.random.default_rng(0), prior))
+    assert kept == Counter(red=400, lead=400)
+
+
 def test_the_dashboard_suggests_the_colour_question_where_the_head_is_seen():
     """`serve.questions.light_ahead`: with the frame's light box, only where the dataset
     would ask the colour (head seen whole, 8 px tall); without one, 5-50 m as before."""

@@ -166,7 +166,15 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                   train_majority_slack: float = typer.Option(
                       None, "--train-majority-slack", help="scene protocol: how far above "
                       "even a training family's most common answer may rise (default 0.05; "
-                      "test splits keep 0.05)")) -> None:
+                      "test splits keep 0.05)"),
+                  train_cause_share: float = typer.Option(
+                      None, "--train-cause-share", help="scene protocol: share of the "
+                      "training frames drawn from those that ask for a cause (default 0.4, "
+                      "which the test split keeps)"),
+                  balance_counterfactual: bool = typer.Option(
+                      False, "--balance-counterfactual", help="scene protocol: size the "
+                      "training cause family with the counterfactual frames' answers "
+                      "counted in, so their \"nothing\" cannot stay its majority")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
     from whydrive.dataset.protocols import PROTOCOLS
@@ -194,6 +202,14 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
             _fail(f"--train-majority-slack is for --protocol scene (it balances the scene "
                   f"families); the {protocol} protocol has its own split")
         _within("--train-majority-slack", train_majority_slack, 0.0, 0.5)
+    if (train_cause_share is not None or balance_counterfactual) and protocol != "scene":
+        _fail(f"--train-cause-share and --balance-counterfactual are for --protocol scene "
+              f"(its cause family); the {protocol} protocol has no cause questions")
+    if train_cause_share is not None:
+        _within("--train-cause-share", train_cause_share, 0.0, 1.0)
+    if balance_counterfactual and not counterfactual:
+        _fail("--balance-counterfactual needs --counterfactual N (it counts their answers "
+              "in the cause family)")
     if prev_offset is not None and not 0 < prev_offset <= 10:
         _fail(f"--prev-offset is {prev_offset}, expected more than 0 and at most 10 seconds")
     for d in drives:
@@ -203,7 +219,10 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
         _fail(f"--out {out} is one of the --drives; expected a directory of its own")
     kw = {k: v for k, v in (("prev_offset_s", prev_offset),
                             ("boundary_extra", boundary_extra),
-                            ("train_majority_slack", train_majority_slack)) if v is not None}
+                            ("train_majority_slack", train_majority_slack),
+                            ("train_cause_frame_share", train_cause_share)) if v is not None}
+    if balance_counterfactual:
+        kw["balance_counterfactual"] = True
     if counterfactual:
         kw["counterfactual"] = counterfactual
         kw["counterfactual_rounds"] = counterfactual_rounds

@@ -84,6 +84,15 @@ class BuildConfig:
     may rise. Each family is balanced by taking at most as many questions as keep its
     majority within this of even, so a rare answer (amber lights) caps the whole family;
     a larger slack keeps more of the common answers for training. Test splits keep 0.05."""
+    train_cause_frame_share: float = 0.4
+    """Scene protocol only: share of the training split's frames drawn from those that ask
+    for a cause (`dataset.scene_build.CAUSE_FRAME_SHARE`, which the test split keeps). More
+    of them give the cause family the real frames to even out many counterfactual ones."""
+    balance_counterfactual: bool = False
+    """Scene protocol only: the training cause family's size is chosen with the
+    counterfactual frames' answers counted in (`scene_build._budget_over`), so that their
+    "nothing" cannot stay its majority; off, it is chosen from the real frames alone and the
+    counterfactual answers are filled around (the committed datasets' build)."""
     prev_offset_s: float = BUILD_PREV_OFFSET_S
     """The previous frame kept beside each sample is this much earlier, whatever the drive's
     frame rate. The strong model reads the car's motion from the two frames; a model trained

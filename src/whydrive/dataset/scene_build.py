@@ -108,7 +108,8 @@ def question_only_ceiling(qas: list[SceneQA]) -> float:
 
 
 CAUSE_FRAME_SHARE = 0.4
-"""Share of the frames drawn from those that ask for a cause (at most all there are)."""
+"""Share of the frames drawn from those that ask for a cause (at most all there are); the
+test split's always, the training split's by default (`BuildConfig.train_cause_frame_share`)."""
 QUESTIONS_PER_FRAME = 9.0
 """`size` frames give about this many questions each (the families' budgets)."""
 
@@ -137,6 +138,50 @@ def _budget(answers: list[str], target: int, slack: float = TEST_MAJORITY_SLACK)
             return b
         b = max(floor, int(b * 0.9))
     return b
+
+
+def _budget_over(answers: list[str], target: int, prior: Counter,
+                 slack: float = TEST_MAJORITY_SLACK) -> int:
+    """`_budget` with `prior` counted in: the largest number of questions, at most `target`,
+    whose take filled over `prior` (`balanced_take(prior=...)`) leaves the family's majority
+    share, prior included, within `slack` of 1/k; where none does (the prior alone tips the
+    family), the number that leaves it most even.
+
+    `_budget` ignores the prior, so a prior larger than the family's even share (4,000
+    counterfactual frames, 3,443 of them "nothing") is not evened out: the real frames fill
+    up to the level around it and the prior's answer stays the majority (0.333 of the cause
+    family against 1/5)."""
+    by = {}
+    for i, a in enumerate(answers):
+        by.setdefault(a, []).append(i)
+    k = len(set(by) | {a for a, n in prior.items() if n})
+    top = min(target, len(answers))
+    if k <= 1 or top == 0:
+        return top
+
+    def majority(b: int) -> float:
+        takes = _fill_over(by, b, prior)
+        total = Counter(prior)
+        total.update(takes)
+        return max(total.values()) / sum(total.values())
+
+    # Tried from the largest down, in steps of 5% and at the size that fills every answer
+    # up to the prior's largest count and no further (where the prior alone tips the
+    # family, the most even it can be).
+    high = max(prior.values())
+    level = sum(min(len(v), max(0, high - prior.get(a, 0))) for a, v in by.items())
+    sizes, b = {min(top, level)}, top
+    while b > 0:
+        sizes.add(b)
+        b = int(b * 0.95)
+    best, best_share = top, 1.0
+    for b in sorted(sizes - {0}, reverse=True):
+        share = majority(b)
+        if share <= 1 / k + slack:
+            return b
+        if share < best_share:
+            best, best_share = b, share
+    return best
 
 
 def build_scene_dataset(drives, out, cfg) -> dict:
@@ -179,7 +224,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
         # waiting is at red lights: drawn uniformly, the cause family's balance would then
         # keep a few hundred of thousands); the rest uniformly.
         asked = np.flatnonzero(pool["cause_asked"].to_numpy())
-        n_asked = min(len(asked), round(n * CAUSE_FRAME_SHARE))
+        share = cfg.train_cause_frame_share if split == "train" else CAUSE_FRAME_SHARE
+        n_asked = min(len(asked), round(n * share))
         causes = pool["cause"].to_numpy()[asked]
         first = asked[balanced_take(list(causes), n_asked, rng)]
         rest = np.setdiff1d(np.arange(len(pool)), first)
@@ -220,8 +266,12 @@ def build_scene_dataset(drives, out, cfg) -> dict:
         subs = sorted({qa.sub for _, qa in cands})
         parts = {sub: [(j, qa) for j, qa in cands if qa.sub == sub] for sub in subs}
         slack = cfg.train_majority_slack if split == "train" else TEST_MAJORITY_SLACK
-        budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs),
-                                slack) for sub in subs}
+        if prior and cfg.balance_counterfactual:
+            budgets = {sub: _budget_over([qa.answer for _, qa in parts[sub]],
+                                         share // len(subs), prior, slack) for sub in subs}
+        else:
+            budgets = {sub: _budget([qa.answer for _, qa in parts[sub]], share // len(subs),
+                                    slack) for sub in subs}
         answer_sets = [{qa.answer for _, qa in parts[sub]} for sub in subs]
         if len(subs) > 1 and not set.intersection(*answer_sets):
             # Kinds with answers of their own (none since protocol version 2, whose distance

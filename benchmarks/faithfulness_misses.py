@@ -3,24 +3,39 @@ read from a `whydrive vqa faithfulness --protocol scene` report and the drives i
 
 - red lights: the share of answers that change when the light turns green, by the height of
   the light's head in the frame (`light_y1 - light_y0`, px) and by the distance to the stop
-  line;
+  line; with `--other-red-heads`, also by how squarely another light's red or amber head
+  faces the camera (below);
 - lead cars whose hazard was wider than the car (`also_removed` > 0, a queue): how many,
   and the share of answers that change.
 
-    python benchmarks/faithfulness_misses.py R   (R: the faithfulness report's --out)
+Each junction gives one approach green at a time, so a light switched green leaves the
+cross street's lights red, and the next junction's keep their own state; their heads can
+face the camera, and a flat emissive lamp stays lit up to 90 degrees off its axis. With
+`--other-red-heads` every red-light frame's episode is replayed from its seed (the env and
+the driver, no camera; `vqa.counterfactual.replayed`) and each other head within the
+camera's field of view and `LIGHT_DRAW_M` is scored by the cosine between its lamps' facing
+and the direction to the camera; a frame is binned by its most squarely facing one (-1:
+none in view).
+
+    python benchmarks/faithfulness_misses.py R [--other-red-heads]   (R: the report's --out)
 """
 
 import argparse
 import itertools
 import json
+import math
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from whydrive.drivelog.reader import DriveLog
 
 HEAD_PX = (0, 10, 20, 40, 1000)
 STOP_M = (-1, 2, 5, 10, 20, 60)
+FACING = (-1.01, 0.0, 0.5, 0.8, 1.0)
+"""Bins of the most squarely facing other red head's cosine; at or below 0 none faces the
+camera."""
 
 
 def _binned(df: pd.DataFrame, col: str, edges) -> list[dict]:
@@ -33,9 +48,56 @@ def _binned(df: pd.DataFrame, col: str, edges) -> list[dict]:
     return out
 
 
+def other_red_heads(drive: str, episode: int, own_light: dict[int, int]) -> dict[int, float]:
+    """{frame: the largest facing cosine of a red or amber head in view, not of the frame's
+    own light `own_light[frame]`} for one episode of a traffic drive (-1.0: none)."""
+    from whydrive.drivelog.drive_config import drive_config_of, env_config_of, make_policy
+    from whydrive.env.town_env import TownDriveEnv
+    from whydrive.sensors.actors import LIGHT_DRAW_M
+    from whydrive.sensors.camera import FOV_DEG
+    from whydrive.sensors.town_props import light_lamps
+    from whydrive.vqa.counterfactual import replayed
+    from whydrive.world.town import Town
+
+    cfg = drive_config_of(DriveLog(drive).info, where=f"{drive}: meta config")
+    town = Town.named(cfg.town)
+    env = TownDriveEnv(town, env_config_of(cfg))
+    policy, reset = make_policy(cfg)(env.config)
+    half_fov = math.radians(FOV_DEG) / 2
+    out = {}
+    try:
+        for f, _, info in replayed(env, policy, reset, cfg.episode_seed(episode),
+                                   max(1, round(30 / cfg.fps)), own_light):
+            ex, ey, yaw = info["x"], info["y"], info["yaw"]
+            best = -1.0
+            for k, lt in enumerate(env.traffic.lights()):
+                if k == own_light[f] or lt.state not in ("r", "y"):
+                    continue
+                p = town.props[lt.prop] if 0 <= lt.prop < len(town.props) else None
+                heads = [light_lamps(p.x, p.y, p.yaw, p.height)
+                         if p is not None and p.kind == "traffic_light"
+                         else light_lamps(*lt.position, lt.heading, 4.5)]
+                if lt.far_position is not None:
+                    heads.append(light_lamps(*lt.far_position, lt.heading, 4.5))
+                for centres, facing in heads:
+                    m = centres[1]
+                    d = math.hypot(m[0] - ex, m[1] - ey)
+                    bearing = math.remainder(math.atan2(m[1] - ey, m[0] - ex) - yaw,
+                                             2 * math.pi)
+                    if 1.0 < d <= LIGHT_DRAW_M and abs(bearing) <= half_fov:
+                        best = max(best, float(np.dot(facing[:2], [ex - m[0], ey - m[1]]) / d))
+            out[f] = best
+    finally:
+        env.close()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("report", type=Path)
+    ap.add_argument("--other-red-heads", action="store_true",
+                    help="replay the red-light frames' episodes and bin them by the other red "
+                         "heads that face the camera")
     a = ap.parse_args()
     f = pd.read_csv(a.report / "frames.csv")
     f = f[f["changed"].notna()]
@@ -47,18 +109,27 @@ def main() -> None:
             tables[key] = DriveLog(r.drive).table(r.episode).set_index("frame")
         t = tables[key].loc[r.frame]
         rows.append({"head_px": float(t["light_y1"] - t["light_y0"]),
-                     "stop_line_m": float(t["stop_line_m"])})
+                     "stop_line_m": float(t["stop_line_m"]), "light_id": int(t["light_id"])})
     f = pd.concat([f.reset_index(drop=True), pd.DataFrame(rows)], axis=1)
-    red = f[f["cause"] == "red_light"]
+    red = f[f["cause"] == "red_light"].copy()
     queue = f[(f["cause"] == "lead_car") & (f["also_removed"] > 0)]
-    print(json.dumps({
-        "report": str(a.report),
-        "red_light": {"frames": len(red), "changed": round(float(red["changed"].mean()), 3),
-                      "by_head_px": _binned(red, "head_px", HEAD_PX),
-                      "by_stop_line_m": _binned(red, "stop_line_m", STOP_M)},
-        "lead_car_queues": {"frames": len(queue),
-                            "changed": round(float(queue["changed"].mean()), 3)
-                            if len(queue) else None}}, indent=1))
+    out = {"report": str(a.report),
+           "red_light": {"frames": len(red), "changed": round(float(red["changed"].mean()), 3),
+                         "by_head_px": _binned(red, "head_px", HEAD_PX),
+                         "by_stop_line_m": _binned(red, "stop_line_m", STOP_M)},
+           "lead_car_queues": {"frames": len(queue),
+                               "changed": round(float(queue["changed"].mean()), 3)
+                               if len(queue) else None}}
+    if a.other_red_heads:
+        facing = {}
+        for (drive, ep), g in red.groupby(["drive", "episode"], sort=False):
+            got = other_red_heads(drive, int(ep), dict(zip(g["frame"], g["light_id"],
+                                                           strict=True)))
+            facing.update({i: got.get(fr, -1.0) for i, fr in zip(g.index, g["frame"],
+                                                                 strict=True)})
+        red["other_red_facing"] = pd.Series(facing)
+        out["red_light"]["by_other_red_head_facing"] = _binned(red, "other_red_facing", FACING)
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

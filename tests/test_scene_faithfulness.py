@@ -135,3 +135,37 @@ def test_a_removed_hazard_takes_its_queue_round_the_bend_and_every_pedestrian_in
     assert after.active.tolist() == [False, False, True, True, True, True, True]
     with pytest.raises(ValueError, match="only a removal"):
         Intervention("green", 0, "red_light", (1,))
+
+
+def test_light_answers_by_size_bins_status_and_red_light_cause_answers_by_head_height():
+    """benchmarks/light_answers_by_size.py reads an evaluate report's predictions: a 12 px
+    red head read as green, an 18 px one read right, and a red-light cause question on an
+    18 px head answered "nothing" land in their bins with those shares."""
+    import importlib.util
+    from pathlib import Path
+
+    import pandas as pd
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "light_answers_by_size.py"
+    spec = importlib.util.spec_from_file_location("light_answers_by_size", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    red, green = "The light is red.", "The light is green."
+    pred = pd.DataFrame([
+        {"family": "status", "answer": red, "predicted": green, "correct": 0, "cause": None,
+         "box": "10,100,14,112"},
+        {"family": "status", "answer": red, "predicted": red, "correct": 1, "cause": None,
+         "box": "10,100,16,118"},
+        {"family": "cause", "answer": "Because the traffic light is red.",
+         "predicted": "Because nothing is in its way.", "correct": 0, "cause": "red_light",
+         "box": "10,100,16,118"},
+        {"family": "exist", "answer": "Yes.", "predicted": "Yes.", "correct": 1,
+         "cause": None, "box": None},
+    ])
+    out = mod.light_answers(pred)
+    status = {(r["from_px"], r["to_px"]): r for r in out["status"]["by_head_px"]}
+    assert status[(10, 15)]["accuracy"] == 0.0
+    assert status[(10, 15)]["per_colour"]["red"]["answered"] == {"green": 1}
+    assert status[(15, 20)]["accuracy"] == 1.0
+    (cause,) = out["cause_red_light"]["by_head_px"]
+    assert (cause["from_px"], cause["questions"], cause["answered_nothing"]) == (15, 1, 1.0)

@@ -145,6 +145,27 @@ def _apply(iv: Intervention | None, actors, lights):
     return actors, lights
 
 
+def replayed(env, policy, reset, seed: int, every: int, frames: Collection[int]
+             ) -> Iterator[tuple[int, np.ndarray, dict]]:
+    """Drive a fresh episode of `env` from `seed` with `policy` (and its `reset`), as the
+    drive recorded it, yielding (frame, observation, info) at each of `frames` (frame k is
+    tick k * `every`); it stops after the last one or where the episode ends. The env holds
+    the traffic and hazards of that moment while the caller has the frame."""
+    obs, info = env.reset(seed=seed)
+    reset()
+    tick, last = 0, max(frames)
+    while True:
+        if tick % every == 0 and tick // every in frames:
+            f = tick // every
+            yield f, obs, info
+            if f >= last:
+                return
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        tick += 1
+        if terminated or truncated:
+            return
+
+
 def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Intervention]]],
                          relabel: Collection[tuple[int, int]] = (),
                          whole: bool = False) -> Iterator[Rendered]:
@@ -188,41 +209,30 @@ def replay_interventions(drive: str | Path, wanted: dict[int, dict[int, list[Int
             seed = cfg.episode_seed(k)
             camera, _ = episode_camera(cfg, town, k, camera)
             table = log.table(k).set_index("frame")
-            obs, info = env.reset(seed=seed)
-            reset()
-            tick, last = 0, max(frames)
-            while True:
-                if tick % every == 0 and tick // every in frames:
-                    f = tick // every
-                    tr = env.traffic
-                    actors, lights = tr.actors(), tr.lights()
-                    orig = camera.render(info["x"], info["y"], info["yaw"], actors, lights,
-                                         tr.crossings)
-                    variants, wholes = {}, {}
-                    for iv in frames[f]:
-                        wholes[iv] = whole_hazard(env.hazards, env.i, float(env.car.speed),
-                                                  iv)
-                        for v in dict.fromkeys((iv, wholes[iv]) if whole else (iv,)):
-                            if v in variants:
-                                continue
-                            a, li = _apply(v, actors, lights)
-                            variants[v] = camera.render(info["x"], info["y"], info["yaw"], a,
-                                                        li, tr.crossings)
-                    logged = reader.read(log.frame_ref(table.loc[f, "image"]))
-                    diff = float(np.abs(logged.astype(np.int16) - orig).mean())
-                    # Without `whole`, the picture keeps the rest of a wider hazard that the
-                    # relabelled observation has not: no label holds for both.
-                    causes = {iv: relabelled_cause(probe, obs, info, iv, env.config)
-                              if whole or wholes[iv] == iv else None
-                              for iv in frames[f]} if (k, f) in relabel else {}
-                    yield Rendered(k, f, orig, variants, diff, causes,
-                                   wholes if whole else {})
-                    if f >= last:
-                        break
-                obs, _, terminated, truncated, info = env.step(policy(obs))
-                tick += 1
-                if terminated or truncated:
-                    break
+            for f, obs, info in replayed(env, policy, reset, seed, every, frames):
+                tr = env.traffic
+                actors, lights = tr.actors(), tr.lights()
+                orig = camera.render(info["x"], info["y"], info["yaw"], actors, lights,
+                                     tr.crossings)
+                variants, wholes = {}, {}
+                for iv in frames[f]:
+                    wholes[iv] = whole_hazard(env.hazards, env.i, float(env.car.speed),
+                                              iv)
+                    for v in dict.fromkeys((iv, wholes[iv]) if whole else (iv,)):
+                        if v in variants:
+                            continue
+                        a, li = _apply(v, actors, lights)
+                        variants[v] = camera.render(info["x"], info["y"], info["yaw"], a,
+                                                    li, tr.crossings)
+                logged = reader.read(log.frame_ref(table.loc[f, "image"]))
+                diff = float(np.abs(logged.astype(np.int16) - orig).mean())
+                # Without `whole`, the picture keeps the rest of a wider hazard that the
+                # relabelled observation has not: no label holds for both.
+                causes = {iv: relabelled_cause(probe, obs, info, iv, env.config)
+                          if whole or wholes[iv] == iv else None
+                          for iv in frames[f]} if (k, f) in relabel else {}
+                yield Rendered(k, f, orig, variants, diff, causes,
+                               wholes if whole else {})
     finally:
         reader.close()
         if camera is not None:

@@ -26,7 +26,6 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from whydrive.drivelog.reader import DriveLog
@@ -53,9 +52,8 @@ def other_red_heads(drive: str, episode: int, own_light: dict[int, int]) -> dict
     own light `own_light[frame]`} for one episode of a traffic drive (-1.0: none)."""
     from whydrive.drivelog.drive_config import drive_config_of, env_config_of, make_policy
     from whydrive.env.town_env import TownDriveEnv
-    from whydrive.sensors.actors import LIGHT_DRAW_M
+    from whydrive.sensors.actors import LIGHT_DRAW_M, LightLayout
     from whydrive.sensors.camera import FOV_DEG
-    from whydrive.sensors.town_props import light_lamps
     from whydrive.vqa.counterfactual import replayed
     from whydrive.world.town import Town
 
@@ -64,28 +62,24 @@ def other_red_heads(drive: str, episode: int, own_light: dict[int, int]) -> dict
     env = TownDriveEnv(town, env_config_of(cfg))
     policy, reset = make_policy(cfg)(env.config)
     half_fov = math.radians(FOV_DEG) / 2
-    out = {}
+    out, lay = {}, None
     try:
         for f, _, info in replayed(env, policy, reset, cfg.episode_seed(episode),
                                    max(1, round(30 / cfg.fps)), own_light):
             ex, ey, yaw = info["x"], info["y"], info["yaw"]
+            lights = env.traffic.lights()
+            if lay is None:  # the heads the camera draws; they never move, states change
+                lay = LightLayout.of(town, lights, ())
             best = -1.0
-            for k, lt in enumerate(env.traffic.lights()):
-                if k == own_light[f] or lt.state not in ("r", "y"):
+            for h, k in enumerate(lay.light):
+                if k == own_light[f] or lights[k].state not in ("r", "y"):
                     continue
-                p = town.props[lt.prop] if 0 <= lt.prop < len(town.props) else None
-                heads = [light_lamps(p.x, p.y, p.yaw, p.height)
-                         if p is not None and p.kind == "traffic_light"
-                         else light_lamps(*lt.position, lt.heading, 4.5)]
-                if lt.far_position is not None:
-                    heads.append(light_lamps(*lt.far_position, lt.heading, 4.5))
-                for centres, facing in heads:
-                    m = centres[1]
-                    d = math.hypot(m[0] - ex, m[1] - ey)
-                    bearing = math.remainder(math.atan2(m[1] - ey, m[0] - ex) - yaw,
-                                             2 * math.pi)
-                    if 1.0 < d <= LIGHT_DRAW_M and abs(bearing) <= half_fov:
-                        best = max(best, float(np.dot(facing[:2], [ex - m[0], ey - m[1]]) / d))
+                m = lay.centres[h, 1]
+                d = math.hypot(m[0] - ex, m[1] - ey)
+                bearing = math.remainder(math.atan2(m[1] - ey, m[0] - ex) - yaw, 2 * math.pi)
+                if 1.0 < d <= LIGHT_DRAW_M and abs(bearing) <= half_fov:
+                    facing = (math.cos(lay.yaw[h]), math.sin(lay.yaw[h]))
+                    best = max(best, (facing[0] * (ex - m[0]) + facing[1] * (ey - m[1])) / d)
             out[f] = best
     finally:
         env.close()

@@ -16,6 +16,7 @@ or "nothing", what holds the answers back is seeing the lamp, not reading the qu
 import argparse
 import itertools
 import json
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -30,13 +31,10 @@ def _height(box: str) -> float:
     return y1 - y0
 
 
-def _short(answer: str) -> str:
-    a = answer.lower()
-    for word in ("red", "green", "yellow", "no traffic light", "nothing", "pedestrian",
-                 "car ahead", "bends", "parked"):
-        if word in a:
-            return word
-    return a
+def _colour(answer: str) -> str:
+    """A status answer's colour ("The light is red." -> "red"), "none" without a light."""
+    m = re.fullmatch(r"The light is (\w+)\.", answer)
+    return m.group(1) if m else "none"
 
 
 def light_answers(pred: pd.DataFrame) -> dict:
@@ -55,13 +53,13 @@ def light_answers(pred: pd.DataFrame) -> dict:
                    "accuracy": round(float(g["correct"].mean()), 3)}
             if name == "status":
                 row["per_colour"] = {
-                    _short(a): {"questions": len(h),
+                    _colour(a): {"questions": len(h),
                                 "accuracy": round(float(h["correct"].mean()), 3),
-                                "answered": dict(Counter(h["predicted"].map(_short)))}
+                                "answered": dict(Counter(h["predicted"].map(_colour)))}
                     for a, h in g.groupby("answer")}
             else:
-                answered = g["predicted"].map(_short)
-                row["answered_nothing"] = round(float((answered == "nothing").mean()), 3)
+                row["answered_nothing"] = round(float((g["predicted_cause"] == "none").mean()),
+                                                3)
             rows.append(row)
         median = round(float(df["head_px"].median()), 1) if len(df) else None
         out[name] = {"questions": len(df), "head_px_median": median, "by_head_px": rows}

@@ -158,7 +158,7 @@ def test_light_answers_by_size_bins_status_and_red_light_cause_answers_by_head_h
          "box": "10,100,16,118"},
         {"family": "cause", "answer": "Because the traffic light is red.",
          "predicted": "Because nothing is in its way.", "correct": 0, "cause": "red_light",
-         "box": "10,100,16,118"},
+         "predicted_cause": "none", "box": "10,100,16,118"},
         {"family": "exist", "answer": "Yes.", "predicted": "Yes.", "correct": 1,
          "cause": None, "box": None},
     ])

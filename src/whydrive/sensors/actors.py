@@ -254,7 +254,7 @@ def place(actors: Actors, looks: ActorLooks, town: Town, planes: np.ndarray,
 
 
 @dataclass(frozen=True, eq=False)
-class _LightLayout:
+class LightLayout:
     """Per head (each light's own, then the far heads of lights that have one,
     `Light.far_position`): its lamps' centres (3, 3), the yaw they face, its pole's
     position, whether the town mesh has no prop for it (then the camera draws its pole and
@@ -268,7 +268,7 @@ class _LightLayout:
     light: np.ndarray
 
     @classmethod
-    def of(cls, town: Town, lights: Sequence[Light], key: tuple) -> _LightLayout:
+    def of(cls, town: Town, lights: Sequence[Light], key: tuple) -> LightLayout:
         props = town.props
         centres, yaw, bare, position, light = [], [], [], [], []
 
@@ -312,7 +312,7 @@ class ActorDrawer:
         self._inst = ctx.buffer(reserve=64 * INSTANCE_FLOATS * 4, dynamic=True)
         self._indirect = ctx.buffer(reserve=64 * 20, dynamic=True)
         self._upload(self._base_v, self._base_t)
-        self._layout: _LightLayout | None = None
+        self._layout: LightLayout | None = None
         self._looks: ActorLooks | None = None
 
     def _upload(self, verts: np.ndarray, tris: np.ndarray) -> None:
@@ -354,11 +354,11 @@ class ActorDrawer:
             self._looks = ActorLooks.of(actors)
         return self._looks
 
-    def light_layout(self, lights: Sequence[Light]) -> _LightLayout:
+    def light_layout(self, lights: Sequence[Light]) -> LightLayout:
         """Where each light's lamps are (they never move: only states change)."""
         key = tuple((lt.prop, lt.position, lt.far_position) for lt in lights)
         if self._layout is None or self._layout.key != key:
-            self._layout = _LightLayout.of(self.town, lights, key)
+            self._layout = LightLayout.of(self.town, lights, key)
         return self._layout
 
     def draw(self, placed: Placed, actors: Actors, lights: Sequence[Light] | None,

@@ -303,6 +303,43 @@ def test_counterfactual_frames_take_the_cause_away_and_ask_again(scene, tmp_path
     assert sum(info["answers"].values()) == len(cf)
 
 
+def test_nothing_points_at_the_green_light_in_training_only(scene, tmp_path):
+    """`nothing_points_at_light`: a training "nothing is in its way" answer (cause or
+    premise, counterfactual frames' too) gets the box of the ego's light head where it is
+    seen whole and green, or was red and the intervention switched it green; every other
+    answer, and the whole test split, is as without it."""
+    drives, ds, _ = scene
+    out = tmp_path / "at-light"
+    build_dataset(drives, out, BuildConfig(protocol="scene", size="400", seed=1,
+                                           counterfactual=30, nothing_points_at_light=True))
+    def bare(rows):
+        return [{k: v for k, v in r.items() if k != "Question_ID"} for r in rows]
+
+    assert bare(_rows(out, "test")) == bare(_rows(ds, "test"))
+    nothing = CAUSE_ANSWER["none"]
+    boxed = {"real": 0, "counterfactual": 0}
+    plain = {r["Path"] + r["Question"]: r for r in _rows(ds, "train")}
+    for r in _rows(out, "train"):
+        cf = re.fullmatch(r"images/(\w+)/cf_d(\d+)_e(\d+)_(\d+)_([a-z_]+?)\d+(?:\+\d+)*\.jpg",
+                          r["Path"])
+        original = (f"images/{cf.group(1)}/d{cf.group(2)}_e{cf.group(3)}_{cf.group(4)}.jpg"
+                    if cf else r["Path"])
+        if r["Answer"] != nothing or r["Family"] not in ("cause", "premise"):
+            if not cf and r["Family"] not in ("cause", "premise"):
+                assert bare([r]) == bare([plain[r["Path"] + r["Question"]]])
+            continue
+        row, _ = _frame(drives, original)
+        green = _light_seen(row) and (row.light_state == "G"
+                                      or (cf is not None and cf.group(5) == "red_light"))
+        assert (r["Box"] != "") == green, (r["Path"], r["Family"])
+        if green:
+            box = [float(v) for v in r["Box"].split(",")]
+            assert box == pytest.approx([row.light_x0, row.light_y0, row.light_x1,
+                                         row.light_y1], abs=0.06)
+            boxed["counterfactual" if cf else "real"] += 1
+    assert boxed["real"] > 0, boxed
+
+
 def test_training_majority_slack_keeps_more_of_a_family_with_a_rare_answer():
     """A family whose rarest answer has 100 of 3,100 questions: with its majority within 5
     points of even (0.30 of 4 answers) it keeps under 1,000, the rare answer capping the

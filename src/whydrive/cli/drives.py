@@ -174,7 +174,12 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                   balance_counterfactual: bool = typer.Option(
                       False, "--balance-counterfactual", help="scene protocol: size the "
                       "training cause family with the counterfactual frames' answers "
-                      "counted in, so their \"nothing\" cannot stay its majority")) -> None:
+                      "counted in, so their \"nothing\" cannot stay its majority"),
+                  nothing_at_light: bool = typer.Option(
+                      False, "--nothing-at-light", help="scene protocol: training "
+                      "\"nothing\" cause answers point at the light head where it is seen "
+                      "whole and green (counterfactual frames' red light switched green "
+                      "too)")) -> None:
     """Cut drives into safe maneuver segments, sample frames, ask and answer."""
     from whydrive.dataset.build import BuildConfig, build_dataset
     from whydrive.dataset.protocols import PROTOCOLS
@@ -202,9 +207,11 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
             _fail(f"--train-majority-slack is for --protocol scene (it balances the scene "
                   f"families); the {protocol} protocol has its own split")
         _within("--train-majority-slack", train_majority_slack, 0.0, 0.5)
-    if (train_cause_share is not None or balance_counterfactual) and protocol != "scene":
-        _fail(f"--train-cause-share and --balance-counterfactual are for --protocol scene "
-              f"(its cause family); the {protocol} protocol has no cause questions")
+    if (train_cause_share is not None or balance_counterfactual or nothing_at_light) \
+            and protocol != "scene":
+        _fail(f"--train-cause-share, --balance-counterfactual and --nothing-at-light are "
+              f"for --protocol scene (its cause family); the {protocol} protocol has no "
+              f"cause questions")
     if train_cause_share is not None:
         _within("--train-cause-share", train_cause_share, 0.0, 1.0)
     if balance_counterfactual and not counterfactual:
@@ -223,6 +230,8 @@ def dataset_build(drives: list[Path] = typer.Option(..., "--drives", help="drive
                             ("train_cause_frame_share", train_cause_share)) if v is not None}
     if balance_counterfactual:
         kw["balance_counterfactual"] = True
+    if nothing_at_light:
+        kw["nothing_points_at_light"] = True
     if counterfactual:
         kw["counterfactual"] = counterfactual
         kw["counterfactual_rounds"] = counterfactual_rounds

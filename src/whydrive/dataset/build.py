@@ -93,6 +93,12 @@ class BuildConfig:
     counterfactual frames' answers counted in (`scene_build._budget_over`), so that their
     "nothing" cannot stay its majority; off, it is chosen from the real frames alone and the
     counterfactual answers are filled around (the committed datasets' build)."""
+    nothing_points_at_light: bool = False
+    """Scene protocol only: the training split's "nothing is in its way" cause and premise
+    answers, counterfactual frames' among them, point at the ego's light head where it is
+    seen whole and green (a red light removed by the intervention is that head switched
+    green). Off, a "nothing" answer has no box, as in the committed datasets; test splits
+    keep none either way, so they are the same split with it or without."""
     prev_offset_s: float = BUILD_PREV_OFFSET_S
     """The previous frame kept beside each sample is this much earlier, whatever the drive's
     frame rate. The strong model reads the car's motion from the two frames; a model trained

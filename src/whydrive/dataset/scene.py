@@ -218,6 +218,17 @@ def light_view(row) -> dict | None:
     return {"seen": seen, "in_frame": in_frame, "box": box if seen else None}
 
 
+def green_light_box(g: dict, switched: bool = False) -> tuple[float, float, float, float] | None:
+    """The box of the ego's light head where the scene graph `g` shows it whole and green
+    (`switched`: an intervention turned it green), else None. What a "nothing is in its way"
+    answer can point at: the light that lets the car go is the evidence that nothing holds
+    it (`BuildConfig.nothing_points_at_light`)."""
+    light = g["light"]
+    if light is None or light["box"] is None:
+        return None
+    return light["box"] if switched or light["state"] == "green" else None
+
+
 def scene_graph(row, actors: pd.DataFrame) -> dict:
     """The scene graph of one frame: its row (a drive table row) and its actors in view."""
     seen = actors[(actors.visible >= VISIBLE_MIN) & (actors.visible_px >= VISIBLE_PX_MIN)]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -19,6 +20,7 @@ from whydrive.dataset.scene import (
     VISIBLE_PX_MIN,
     SceneQA,
     _pick,
+    green_light_box,
     light_view,
     questions,
     scene_graph,
@@ -252,6 +254,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
         g = scene_graph(r, actors_of.get((r.drive, r.episode, r.frame), empty))
         graphs.append(g)
         fam = questions(g, j)
+        if cfg.nothing_points_at_light and r.split == "train":
+            fam = _nothing_at_light(fam, green_light_box(g))
         for f, qas in fam.items():
             for qa in qas:
                 per_split.setdefault(r.split, {}).setdefault(f, []).append((j, qa))
@@ -323,7 +327,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
     # card's question-only ceiling reads the very questions they are asked.
     first_key = sum(1 for j, r in enumerate(chosen.itertuples())
                     if r.split == "train" and j in keep)
-    record("train", "cause", kept, [_counterfactual_qa(cf, first_key + i, actors_of, empty)
+    record("train", "cause", kept, [_counterfactual_qa(cf, first_key + i, actors_of, empty,
+                                                       cfg.nothing_points_at_light)
                                     for i, cf in enumerate(cf_frames)])
     if cf_frames:
         families_card["train"]["cause"]["counterfactual_questions"] = len(cf_frames)
@@ -356,7 +361,8 @@ def build_scene_dataset(drives, out, cfg) -> dict:
             key += 1
         if split == "train":
             for cf in cf_frames:
-                samples.append(_counterfactual_sample(cf, key, Path(out), actors_of, empty))
+                samples.append(_counterfactual_sample(cf, key, Path(out), actors_of, empty,
+                                                      cfg.nothing_points_at_light))
                 key += 1
     answers = sorted({qa.answer for _, qas in samples for qa in qas})
     objects = {f"images/{r.town}/d{r.drive}_e{r.episode:06d}_{r.frame:06d}.jpg":
@@ -396,7 +402,20 @@ def write_objects(root, objects: dict[str, list[dict]]) -> None:
                                 "frames": frames})
 
 
-def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame):
+def _nothing_at_light(fam: dict[str, list[SceneQA]],
+                      box: tuple[float, float, float, float] | None) -> dict[str, list[SceneQA]]:
+    """The frame's "nothing is in its way" answers (cause and premise) given the box of its
+    green light head, where one is seen whole: they had no box at all, so where the
+    first glimpse looked for a "nothing" was never trained, and a red head read as
+    green got the same answer as a green one looked at."""
+    if box is None:
+        return fam
+    return {f: [replace(qa, box=box) if f in ("cause", "premise") and qa.cause == "none"
+                and qa.box is None else qa for qa in qas] for f, qas in fam.items()}
+
+
+def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame,
+                           at_light: bool = False):
     """A counterfactual frame (`dataset.scene_counterfactual`) as a training sample with its
     one question: why the car acts as it does without the cause it had."""
     from whydrive.dataset.layout import Sample
@@ -404,12 +423,15 @@ def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFr
     r = cf.row
     return (Sample("train", root / cf.image, cf.image, r.town, r.maneuver, r.segment, key,
                    root / cf.prev_image, cf.prev_image),
-            [_counterfactual_qa(cf, key, actors_of, empty)])
+            [_counterfactual_qa(cf, key, actors_of, empty, at_light)])
 
 
-def _counterfactual_qa(cf, key: int, actors_of: dict, empty: pd.DataFrame) -> SceneQA:
+def _counterfactual_qa(cf, key: int, actors_of: dict, empty: pd.DataFrame,
+                       at_light: bool = False) -> SceneQA:
     """The counterfactual frame's cause question, answered with the cause left once the
-    recorded one is removed, with the box of what it names."""
+    recorded one is removed, with the box of what it names; with `at_light`, a "nothing"
+    answer points at the ego's light head where it is seen whole and green (a red light
+    removed is its head switched green: the same box)."""
     r = cf.row
     aid = cf.actor_id if cf.cause in ("lead_car", "pedestrian", "parked_car") else -1
     box = None
@@ -425,5 +447,7 @@ def _counterfactual_qa(cf, key: int, actors_of: dict, empty: pd.DataFrame) -> Sc
         # a red-light answer points at the head wherever the frame shows it whole.
         view = light_view(r)
         box = view["box"] if view is not None else None
+    elif at_light and cf.cause == "none":
+        box = green_light_box(scene_graph(r, empty), switched=cf.removed == "red_light")
     return SceneQA(_pick("cause", key, False), CAUSE_ANSWER[cf.cause], "cause", cf.cause, aid,
                    box, sub="cause")

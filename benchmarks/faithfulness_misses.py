@@ -52,8 +52,9 @@ def other_red_heads(drive: str, episode: int, own_light: dict[int, int]) -> dict
     own light `own_light[frame]`} for one episode of a traffic drive (-1.0: none)."""
     from whydrive.drivelog.drive_config import drive_config_of, env_config_of, make_policy
     from whydrive.env.town_env import TownDriveEnv
-    from whydrive.sensors.actors import LIGHT_DRAW_M, LightLayout
+    from whydrive.sensors.actors import LIGHT_DRAW_M
     from whydrive.sensors.camera import FOV_DEG
+    from whydrive.sensors.light_layout import LightLayout
     from whydrive.vqa.counterfactual import replayed
     from whydrive.world.town import Town
 

@@ -337,7 +337,7 @@ def test_nothing_points_at_the_green_light_in_training_only(scene, tmp_path):
             assert box == pytest.approx([row.light_x0, row.light_y0, row.light_x1,
                                          row.light_y1], abs=0.06)
             boxed["counterfactual" if cf else "real"] += 1
-    assert boxed["real"] > 0, boxed
+    assert boxed["real"] > 0 and boxed["counterfactual"] > 0, boxed
 
 
 def test_training_majority_slack_keeps_more_of_a_family_with_a_rare_answer():

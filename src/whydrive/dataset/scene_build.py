@@ -404,14 +404,13 @@ def write_objects(root, objects: dict[str, list[dict]]) -> None:
 
 def _nothing_at_light(fam: dict[str, list[SceneQA]],
                       box: tuple[float, float, float, float] | None) -> dict[str, list[SceneQA]]:
-    """The frame's "nothing is in its way" answers (cause and premise) given the box of its
-    green light head, where one is seen whole: they had no box at all, so where the
-    first glimpse looked for a "nothing" was never trained, and a red head read as
-    green got the same answer as a green one looked at."""
+    """The frame's "nothing is in its way" answers (cause and premise; they name no object,
+    so they have no box) given the box of its green light head, where one is seen whole:
+    without it, where the first glimpse should look for a "nothing" is never trained."""
     if box is None:
         return fam
     return {f: [replace(qa, box=box) if f in ("cause", "premise") and qa.cause == "none"
-                and qa.box is None else qa for qa in qas] for f, qas in fam.items()}
+                else qa for qa in qas] for f, qas in fam.items()}
 
 
 def _counterfactual_sample(cf, key: int, root, actors_of: dict, empty: pd.DataFrame,
